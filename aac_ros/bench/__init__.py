@@ -1,0 +1,1 @@
+"""Benchmarks (`aac-ros bench ...`): JSON figures with medians and same-run baselines."""

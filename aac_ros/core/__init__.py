@@ -1,0 +1,1 @@
+"""Pure numpy/scipy/pinocchio core of aac_ros. Never imports rclpy."""

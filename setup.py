@@ -1,0 +1,45 @@
+"""ament_python package definition for aac_ros (colcon build, or pip install)."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "aac_ros"
+EXECUTABLES = ("planner", "controller", "sim_arm", "recorder", "replay", "send_goal")
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", sorted(glob("config/*.*"))),
+    ],
+    python_requires=">=3.10",
+    install_requires=[
+        "setuptools",
+        "numpy>=1.26",
+        "scipy>=1.11",
+        "pyyaml",
+        "mcap>=1.1",
+        "numba>=0.59",
+        "threadpoolctl",
+        "matplotlib",
+    ],
+    extras_require={
+        # Everything a fresh (non-ROS) machine needs; on a ROS machine these come from rosdep.
+        "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces", "pin==4.1.0"],
+        "test": ["pytest", "hypothesis", "rosbags", "example-robot-data",
+                 "colcon-common-extensions", "ros-jazzy-ament-package"],
+    },
+    zip_safe=True,
+    maintainer="aac_ros maintainers",
+    maintainer_email="maintainers@aac-ros.dev",
+    description="Minimum Angular Acceleration Control for ROS 2 Jazzy",
+    license="Apache-2.0",
+    tests_require=["pytest"],
+    entry_points={
+        "console_scripts": [f"{exe} = {PACKAGE}.nodes.{exe}:main" for exe in EXECUTABLES]
+        + ["aac-ros = aac_ros.cli:main"],
+    },
+)
