@@ -1,0 +1,1106 @@
+r"""The AAC sweep: a discrete-time, time-varying LQ tracking problem in joint-acceleration space.
+
+State ``x = [θ, θ̄, θ̇]`` (3n, stacked by kind: all angles, then all integral states, then all
+velocities), control ``u = E[θ̈]`` (n). Continuous model (paper eqs. 6–7, with a task gate σ_t
+on the integrator, see below)::
+
+    ẋ = a_t x + b u + k_t,   a_t = [[0, 0, I], [σ_t I, 0, 0], [0, 0, 0]],   b = [0; 0; I]
+
+``a_t`` is nilpotent (a³ = 0), so the exact zero-order-hold discretisation at step ``h`` is::
+
+    A = I + a h + a² h²/2,   D = I h + a h²/2 + a² h³/6,   B = D b
+    x_{k+1} = A_k x_k + B_k u_k + D_k k_k + (c + Σ_i g_i x_i + Σ_j h_j u_j) √h ε_k,  ε_k ~ N(0, I)
+
+Cost (discounted with γ = exp(−h/λ), λ the paper's temporal discount)::
+
+    J = E Σ_{k<T} γ^k h [(x_k − y_k)' p_k (x_k − y_k) + (u_k − ω_k)' q_k (u_k − ω_k)]
+        + γ^T h (x_T − y_T)' p_T (x_T − y_T)
+
+Value ``V_k(x) = x' P_k x − 2 s_k' x + c_k``; with ``P̃ = γ P_{k+1}``, ``s̃ = γ s_{k+1}``::
+
+    Quu = h q + B'P̃B + h Ĥ           Ĥ_jl = Tr(h_j' P̃ h_l)
+    Qux = B'P̃A + h F                  F_ji = Tr(h_j' P̃ g_i)
+    Qxx = h p + A'P̃A + h Ĝ            Ĝ_il = Tr(g_i' P̃ g_l)
+    qu  = B's̃ + h q ω − B'P̃d − h h̄    h̄_j = Tr(h_j' P̃ c),  d = D k
+    qx  = h p y + A's̃ − A'P̃d − h ḡ    ḡ_i = Tr(g_i' P̃ c)
+    u*  = kff − K x,   K = Quu⁻¹ Qux,   kff = Quu⁻¹ qu          (w1 = kff, w2 = −K)
+    P_k = Qxx − Qux'K,   s_k = qx − Qux' kff,
+    c_k = h y'py + h ω'qω + d'P̃d − 2 s̃'d + γ c_{k+1} + h Tr(c'P̃c) − qu' kff
+
+This is the paper's eqs. 13–24 derived in discrete time; it does not reproduce the printed
+typos (eq. 22 ``−2αa`` is ``−(αa + a'α)``; eq. 20 ``w2 = −q̄(…)`` is ``−q̄⁻¹(…)``). Additive
+noise ``c`` only changes the constant (certainty equivalence); ``g`` and ``h`` change the gains.
+
+The integral state θ̄ is ``∫ σ(t)(θ − ξ(t)) dt``: the tracking error integrated over the task
+windows only (σ = 1 there, 0 in flight), starting from 0 when the plan starts, target 0. The
+drift ``k_t = −σ_t [0; ξ_t; 0]`` carries the ``−ξ`` term.
+
+Three solvers, one contract:
+
+* :func:`solve_dense` — a straightforward dense numpy sweep of the formulas above; supports every
+  term (noise ``g``, ``h``). It is the reference and the benchmark baseline.
+* the coupled numba kernel (full ``p``, ``q``; ``c`` but no ``g``/``h``) exploits ``A = A3 ⊗ I``.
+* the separable numba kernel (a :class:`SeparableAACProblem`: per-joint 3×3 blocks, scalar
+  control per joint) — with weights shared by all joints the gains are computed once.
+
+:func:`solve` picks the fastest applicable one. :func:`retarget` reuses the gains of a solution
+for a new target (the gains do not depend on ``y``, ``ω``, ``k``, ``c``): only the feed-forward
+pass runs again.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional, Union
+
+import numpy as np
+import scipy.linalg
+
+try:  # numba is a hard dependency of the package, but keep the module importable without it
+    import numba
+
+    _njit = numba.njit(cache=True, fastmath=False, nogil=True)
+except ImportError:  # pragma: no cover
+    numba = None
+
+    def _njit(f):
+        return f
+
+
+# --------------------------------------------------------------------------------------------
+# Discretisation
+# --------------------------------------------------------------------------------------------
+
+def zoh_joint(dt: float, gate: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact ZOH matrices of one joint's ``[θ, θ̄, θ̇]`` triple-integrator chain.
+
+    Parameters
+    ----------
+    dt : float
+        Step h in seconds.
+    gate : float
+        σ, the integrator gate (1 inside a task window, 0 in flight).
+
+    Returns
+    -------
+    A3 : (3, 3) ndarray
+        ``e^{a h} = I + a h + a² h²/2 = [[1, 0, h], [σh, 1, σh²/2], [0, 0, 1]]``.
+    B3 : (3,) ndarray
+        ``[h²/2, σh³/6, h]``.
+    D3 : (3, 3) ndarray
+        ``∫₀ʰ e^{a s} ds = I h + a h²/2 + a² h³/6``, the map of a drift held over the step.
+    """
+    h, s = float(dt), float(gate)
+    A3 = np.array([[1.0, 0.0, h], [s * h, 1.0, s * h * h / 2], [0.0, 0.0, 1.0]])
+    D3 = np.array([[h, 0.0, h * h / 2], [s * h * h / 2, h, s * h ** 3 / 6], [0.0, 0.0, h]])
+    return A3, D3[:, 2].copy(), D3
+
+
+def zoh(dt: float, n: int, gate: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact ZOH ``(A, B, D)`` of the stacked state ``[θ, θ̄, θ̇]`` of n joints (``A3 ⊗ I_n``)."""
+    A3, B3, D3 = zoh_joint(dt, gate)
+    eye = np.eye(n)
+    return np.kron(A3, eye), np.kron(B3[:, None], eye), np.kron(D3, eye)
+
+
+def joint_to_state_index(n: int) -> np.ndarray:
+    """Permutation ``perm`` with ``x_stacked[perm] = x_per_joint`` (``[θ_j, θ̄_j, θ̇_j]`` per joint)."""
+    return (np.arange(3)[None, :] * n + np.arange(n)[:, None]).ravel()
+
+
+def discount_factor(dt: float, discount: Optional[float]) -> float:
+    """γ = exp(−h/λ); ``None`` or ``inf`` means no discount (γ = 1)."""
+    if discount is None or np.isinf(discount):
+        return 1.0
+    if not discount > 0:
+        raise ValueError(f"discount λ must be > 0 seconds (or None), got {discount!r}")
+    return float(np.exp(-dt / discount))
+
+
+# --------------------------------------------------------------------------------------------
+# Problems
+# --------------------------------------------------------------------------------------------
+
+def _finite(name: str, a: np.ndarray) -> None:
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or inf")
+
+
+def _shape(name: str, a: np.ndarray, shape: tuple) -> None:
+    if a.shape != shape:
+        raise ValueError(f"{name} has shape {a.shape}, expected {shape}")
+
+
+def _check_spd(name: str, mats: np.ndarray, strict: bool) -> None:
+    """Raise ValueError unless every matrix in ``mats`` (…, m, m) is symmetric PD (or PSD)."""
+    if not np.allclose(mats, np.swapaxes(mats, -1, -2), rtol=1e-10, atol=1e-12 * max(1.0, np.abs(mats).max(initial=0))):
+        raise ValueError(f"{name} is not symmetric")
+    flat = mats.reshape((-1,) + mats.shape[-2:])
+    uniq = np.unique(flat, axis=0) if flat.shape[0] > 1 else flat
+    eig = np.linalg.eigvalsh(uniq)
+    scale = max(1.0, float(np.abs(eig).max(initial=0.0)))
+    if strict and not np.all(eig > 1e-12 * scale):
+        raise ValueError(f"{name} is not positive definite (smallest eigenvalue {eig.min():.3g})")
+    if not strict and not np.all(eig > -1e-9 * scale):
+        raise ValueError(f"{name} is not positive semi-definite (smallest eigenvalue {eig.min():.3g})")
+
+
+def steps_for(duration: float, dt: float) -> int:
+    """Number of steps in ``duration`` seconds; ValueError unless it is a whole number of ``dt``."""
+    if not (np.isfinite(duration) and np.isfinite(dt)) or dt <= 0 or duration <= 0:
+        raise ValueError(f"horizon {duration!r} s and step {dt!r} s must be finite and positive")
+    steps = int(round(duration / dt))
+    if abs(steps * dt - duration) > 1e-9 * max(1.0, duration):
+        raise ValueError(f"horizon {duration} s is not a whole number of steps of {dt} s")
+    return steps
+
+
+@dataclass
+class AACProblem:
+    """A coupled AAC problem over T steps of n joints (state dimension N = 3n).
+
+    Parameters
+    ----------
+    dt : float
+        Step h (s).
+    p : (T+1, N, N) ndarray
+        Symmetric PSD task weights (zero outside the task windows); ``p[T]`` is terminal.
+    q : (T, n, n) ndarray
+        Symmetric PD acceleration weights.
+    y : (T+1, N) ndarray
+        State targets (θ target ξ, θ̄ target 0, θ̇ target).
+    omega : (T, n) ndarray, optional
+        Desired accelerations ω (default 0).
+    k : (T, N) ndarray, optional
+        Drift held over each step (default 0).
+    gate : (T,) ndarray, optional
+        Integrator gate σ per step (default 1: θ̄ integrates θ everywhere, the paper's model).
+    discount : float, optional
+        λ in seconds (γ = exp(−h/λ)); None = no discount.
+    c : (N, m) ndarray, optional
+        Additive noise dispersion.
+    g : (N, N, m) ndarray, optional
+        State-dependent noise: ``g[i]`` multiplies x_i.
+    h : (n, N, m) ndarray, optional
+        Control-dependent noise: ``h[j]`` multiplies u_j.
+    validate : bool
+        Check shapes, finiteness and definiteness (ValueError with the reason).
+    """
+
+    dt: float
+    p: np.ndarray
+    q: np.ndarray
+    y: np.ndarray
+    omega: Optional[np.ndarray] = None
+    k: Optional[np.ndarray] = None
+    gate: Optional[np.ndarray] = None
+    discount: Optional[float] = None
+    c: Optional[np.ndarray] = None
+    g: Optional[np.ndarray] = None
+    h: Optional[np.ndarray] = None
+    validate: bool = field(default=True, repr=False)
+
+    def __post_init__(self) -> None:
+        self.p = np.ascontiguousarray(self.p, dtype=float)
+        self.q = np.ascontiguousarray(self.q, dtype=float)
+        self.y = np.ascontiguousarray(self.y, dtype=float)
+        if self.p.ndim != 3 or self.q.ndim != 3:
+            raise ValueError("p must be (T+1, 3n, 3n) and q (T, n, n)")
+        T, n = self.q.shape[0], self.q.shape[1]
+        N = 3 * n
+        if T < 1:
+            raise ValueError("the horizon must have at least one step")
+        self.omega = np.zeros((T, n)) if self.omega is None else np.ascontiguousarray(self.omega, float)
+        self.k = np.zeros((T, N)) if self.k is None else np.ascontiguousarray(self.k, float)
+        self.gate = np.ones(T) if self.gate is None else np.ascontiguousarray(self.gate, float)
+        if self.c is not None:
+            self.c = np.ascontiguousarray(self.c, float)
+            if self.c.ndim == 1:
+                self.c = self.c[:, None]
+        if self.g is not None:
+            self.g = np.ascontiguousarray(self.g, float)
+        if self.h is not None:
+            self.h = np.ascontiguousarray(self.h, float)
+        if not self.validate:
+            return
+        if not (np.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be a positive finite number of seconds, got {self.dt!r}")
+        _shape("p", self.p, (T + 1, N, N))
+        _shape("q", self.q, (T, n, n))
+        _shape("y", self.y, (T + 1, N))
+        _shape("omega", self.omega, (T, n))
+        _shape("k", self.k, (T, N))
+        _shape("gate", self.gate, (T,))
+        for name in ("p", "q", "y", "omega", "k", "gate", "c", "g", "h"):
+            if getattr(self, name) is not None:
+                _finite(name, getattr(self, name))
+        if self.c is not None and (self.c.ndim != 2 or self.c.shape[0] != N):
+            raise ValueError(f"c has shape {self.c.shape}, expected ({N}, m)")
+        m = None if self.c is None else self.c.shape[1]
+        if self.g is not None:
+            if self.g.ndim != 3 or self.g.shape[:2] != (N, N) or (m is not None and self.g.shape[2] != m):
+                raise ValueError(f"g has shape {self.g.shape}, expected ({N}, {N}, m)")
+            m = self.g.shape[2]
+        if self.h is not None:
+            if self.h.ndim != 3 or self.h.shape[:2] != (n, N) or (m is not None and self.h.shape[2] != m):
+                raise ValueError(f"h has shape {self.h.shape}, expected ({n}, {N}, m)")
+        discount_factor(self.dt, self.discount)
+        _check_spd("q", self.q, strict=True)
+        _check_spd("p", self.p, strict=False)
+
+    @property
+    def steps(self) -> int:
+        """T, the number of control steps."""
+        return self.q.shape[0]
+
+    @property
+    def n(self) -> int:
+        """Number of joints."""
+        return self.q.shape[1]
+
+
+@dataclass
+class SeparableAACProblem:
+    """An AAC problem that splits into n independent 3-state problems (one per joint).
+
+    Per-joint quantities are in per-joint order ``[θ_j, θ̄_j, θ̇_j]``. A joint axis of size 1
+    (``p``, ``q``) means the same weights for every joint: the gains are then solved once.
+
+    Parameters
+    ----------
+    dt : float
+        Step h (s).
+    n : int
+        Number of joints.
+    p : (T+1, J, 3, 3) ndarray
+        PSD per-joint task weights, J = n or 1 (shared).
+    q : (T, J) ndarray
+        Positive per-joint acceleration weights, J = n or 1.
+    y : (T+1, n, 3) ndarray
+        Per-joint state targets.
+    omega : (T, n) ndarray, optional
+    k : (T, n, 3) ndarray, optional
+    gate : (T,) ndarray, optional
+    discount : float, optional
+    c : (n, 3) ndarray, optional
+        Joint j's own noise source loads its triple with ``c[j]`` (diagonal-per-joint noise).
+    """
+
+    dt: float
+    n: int
+    p: np.ndarray
+    q: np.ndarray
+    y: np.ndarray
+    omega: Optional[np.ndarray] = None
+    k: Optional[np.ndarray] = None
+    gate: Optional[np.ndarray] = None
+    discount: Optional[float] = None
+    c: Optional[np.ndarray] = None
+    validate: bool = field(default=True, repr=False)
+
+    def __post_init__(self) -> None:
+        self.p = np.ascontiguousarray(self.p, dtype=float)
+        self.q = np.ascontiguousarray(self.q, dtype=float)
+        self.y = np.ascontiguousarray(self.y, dtype=float)
+        n = int(self.n)
+        if self.q.ndim != 2:
+            raise ValueError("q must be (T, n) or (T, 1) for a separable problem")
+        T = self.q.shape[0]
+        if T < 1:
+            raise ValueError("the horizon must have at least one step")
+        self.omega = np.zeros((T, n)) if self.omega is None else np.ascontiguousarray(self.omega, float)
+        self.k = np.zeros((T, n, 3)) if self.k is None else np.ascontiguousarray(self.k, float)
+        self.gate = np.ones(T) if self.gate is None else np.ascontiguousarray(self.gate, float)
+        self.c = np.zeros((n, 3)) if self.c is None else np.ascontiguousarray(self.c, float)
+        if not self.validate:
+            return
+        if not (np.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be a positive finite number of seconds, got {self.dt!r}")
+        J = self.q.shape[1]
+        if J not in (1, n):
+            raise ValueError(f"q has {J} joints, expected {n} or 1")
+        _shape("p", self.p, (T + 1, J, 3, 3))
+        _shape("y", self.y, (T + 1, n, 3))
+        _shape("omega", self.omega, (T, n))
+        _shape("k", self.k, (T, n, 3))
+        _shape("gate", self.gate, (T,))
+        _shape("c", self.c, (n, 3))
+        for name in ("p", "q", "y", "omega", "k", "gate", "c"):
+            _finite(name, getattr(self, name))
+        discount_factor(self.dt, self.discount)
+        if not np.all(self.q > 0):
+            raise ValueError(f"q is not positive definite (smallest weight {self.q.min():.3g})")
+        _check_spd("p", self.p, strict=False)
+
+    @property
+    def steps(self) -> int:
+        """T, the number of control steps."""
+        return self.q.shape[0]
+
+    @property
+    def shared_weights(self) -> bool:
+        """True when every joint has the same p and q (gains computed once)."""
+        return self.q.shape[1] == 1
+
+    def to_coupled(self) -> AACProblem:
+        """The same problem as a dense :class:`AACProblem` (for tests and the baseline)."""
+        n, T = self.n, self.steps
+        N = 3 * n
+        perm = joint_to_state_index(n)
+        p_j = np.broadcast_to(self.p, (T + 1, n, 3, 3))
+        p = np.zeros((T + 1, N, N))
+        for j in range(n):
+            idx = perm[3 * j:3 * j + 3]
+            p[:, idx[:, None], idx[None, :]] = p_j[:, j]
+        q = np.zeros((T, n, n))
+        q[:, np.arange(n), np.arange(n)] = np.broadcast_to(self.q, (T, n))
+        y = np.empty((T + 1, N))
+        y[:, perm] = self.y.reshape(T + 1, N)
+        k = np.empty((T, N))
+        k[:, perm] = self.k.reshape(T, N)
+        c = None
+        if np.any(self.c):
+            c = np.zeros((N, n))
+            for j in range(n):
+                c[perm[3 * j:3 * j + 3], j] = self.c[j]
+        return AACProblem(self.dt, p, q, y, self.omega.copy(), k, self.gate.copy(), self.discount, c=c)
+
+
+# --------------------------------------------------------------------------------------------
+# Solutions
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class AACSolution:
+    """Policy ``u_k = w1_k + w2_k x`` and value ``V_k(x) = x'P_k x − 2 s_k'x + c_k``.
+
+    For a separable problem the gains are kept compact (``K_joint`` (T, J, 3) in per-joint
+    order, ``P_joint`` (T+1, J, 3, 3)); ``w2`` and ``P`` expand them on first use.
+    """
+
+    dt: float
+    n: int
+    w1: np.ndarray                       # (T, n)
+    s: np.ndarray                        # (T+1, 3n) stacked order
+    const: np.ndarray                    # (T+1,)
+    gate: np.ndarray                     # (T,)
+    k: np.ndarray                        # (T, 3n) drift, stacked order
+    _w2: Optional[np.ndarray] = None     # (T, n, 3n)
+    _P: Optional[np.ndarray] = None      # (T+1, 3n, 3n)
+    K_joint: Optional[np.ndarray] = None  # (T, J, 3)
+    P_joint: Optional[np.ndarray] = None  # (T+1, J, 3, 3)
+    Quu: Optional[np.ndarray] = None     # (T, n, n) coupled, or (T, J) separable
+
+    @property
+    def steps(self) -> int:
+        return self.w1.shape[0]
+
+    @property
+    def separable(self) -> bool:
+        return self.K_joint is not None
+
+    @property
+    def w2(self) -> np.ndarray:
+        """Feedback gains (T, n, 3n), ``w2 = −K``."""
+        if self._w2 is None:
+            T, n = self.steps, self.n
+            w2 = np.zeros((T, n, 3 * n))
+            K = np.broadcast_to(self.K_joint, (T, n, 3))
+            j = np.arange(n)
+            for c in range(3):
+                w2[:, j, c * n + j] = -K[:, :, c]
+            self._w2 = w2
+        return self._w2
+
+    @property
+    def P(self) -> np.ndarray:
+        """Value Hessians (T+1, 3n, 3n)."""
+        if self._P is None:
+            T, n = self.steps, self.n
+            perm = joint_to_state_index(n)
+            P = np.zeros((T + 1, 3 * n, 3 * n))
+            Pj = np.broadcast_to(self.P_joint, (T + 1, n, 3, 3))
+            for j in range(n):
+                idx = perm[3 * j:3 * j + 3]
+                P[:, idx[:, None], idx[None, :]] = Pj[:, j]
+            self._P = P
+        return self._P
+
+    def value(self, x: np.ndarray, step: int = 0) -> float:
+        """Expected cost-to-go ``V_k(x)`` from state x at step k."""
+        x = np.asarray(x, float)
+        return float(x @ self.P[step] @ x - 2 * self.s[step] @ x + self.const[step])
+
+    def control(self, x: np.ndarray, step: int) -> np.ndarray:
+        """``u_k = w1_k + w2_k x``."""
+        return self.w1[step] + self.w2[step] @ np.asarray(x, float)
+
+    def expected_trajectory(self, x0: np.ndarray) -> np.ndarray:
+        """Mean state trajectory (T+1, 3n) from ``x0`` under the policy (noise has zero mean)."""
+        x0 = np.asarray(x0, float)
+        n, T = self.n, self.steps
+        if x0.shape != (3 * n,):
+            raise ValueError(f"x0 has shape {x0.shape}, expected ({3 * n},)")
+        if self.separable:
+            perm = joint_to_state_index(n)
+            xj = x0[perm].reshape(n, 3)
+            K = np.ascontiguousarray(np.broadcast_to(self.K_joint, (T, n, 3)))
+            kj = np.ascontiguousarray(self.k[:, perm].reshape(T, n, 3))
+            out = _rollout_separable(self.dt, xj, K, self.w1, kj, self.gate)
+            X = np.empty((T + 1, 3 * n))
+            X[:, perm] = out.reshape(T + 1, 3 * n)
+            return X
+        return _rollout_coupled(self.dt, x0, self.w1, self.w2, self.k, self.gate)
+
+
+@_njit
+def _rollout_separable(h, xj, K, kff, kj, gate):  # pragma: no cover - numba
+    T, n = kff.shape
+    out = np.empty((T + 1, n, 3))
+    out[0] = xj
+    for t in range(T):
+        s = gate[t]
+        for j in range(n):
+            th, ib, v = out[t, j, 0], out[t, j, 1], out[t, j, 2]
+            u = kff[t, j] - (K[t, j, 0] * th + K[t, j, 1] * ib + K[t, j, 2] * v)
+            k0, k1, k2 = kj[t, j, 0], kj[t, j, 1], kj[t, j, 2]
+            out[t + 1, j, 0] = th + h * v + h * h / 2 * u + h * k0 + h * h / 2 * k2
+            out[t + 1, j, 1] = (ib + s * h * th + s * h * h / 2 * v + s * h ** 3 / 6 * u
+                                + s * h * h / 2 * k0 + h * k1 + s * h ** 3 / 6 * k2)
+            out[t + 1, j, 2] = v + h * u + h * k2
+    return out
+
+
+def _rollout_coupled(h, x0, w1, w2, k, gate):
+    T, n = w1.shape
+    X = np.empty((T + 1, 3 * n))
+    X[0] = x0
+    cache: dict[float, tuple] = {}
+    for t in range(T):
+        g = float(gate[t])
+        if g not in cache:
+            cache[g] = zoh(h, n, g)
+        A, B, D = cache[g]
+        u = w1[t] + w2[t] @ X[t]
+        X[t + 1] = A @ X[t] + B @ u + D @ k[t]
+    return X
+
+
+# --------------------------------------------------------------------------------------------
+# Dense reference sweep (and benchmark baseline)
+# --------------------------------------------------------------------------------------------
+
+def solve_dense(problem: AACProblem) -> AACSolution:
+    """Straightforward dense numpy sweep of the module's equations, every term included.
+
+    Costs O(T N³) with full matrix products per step; the reference for tests and the
+    baseline of ``aac-ros bench plan``.
+    """
+    if isinstance(problem, SeparableAACProblem):
+        problem = problem.to_coupled()
+    pr = problem
+    T, n = pr.steps, pr.n
+    N, h = 3 * n, pr.dt
+    gamma = discount_factor(h, pr.discount)
+    P = np.empty((T + 1, N, N))
+    s = np.empty((T + 1, N))
+    const = np.empty(T + 1)
+    w1 = np.empty((T, n))
+    w2 = np.empty((T, n, N))
+    Quu_all = np.empty((T, n, n))
+    P[T] = h * pr.p[T]
+    s[T] = h * pr.p[T] @ pr.y[T]
+    const[T] = h * pr.y[T] @ pr.p[T] @ pr.y[T]
+    for t in range(T - 1, -1, -1):
+        A, B, D = zoh(h, n, pr.gate[t])
+        Pt, st = gamma * P[t + 1], gamma * s[t + 1]
+        d = D @ pr.k[t]
+        Quu = h * pr.q[t] + B.T @ Pt @ B
+        Qux = B.T @ Pt @ A
+        Qxx = h * pr.p[t] + A.T @ Pt @ A
+        qu = B.T @ st + h * pr.q[t] @ pr.omega[t] - B.T @ Pt @ d
+        qx = h * pr.p[t] @ pr.y[t] + A.T @ st - A.T @ Pt @ d
+        c0 = (h * pr.y[t] @ pr.p[t] @ pr.y[t] + h * pr.omega[t] @ pr.q[t] @ pr.omega[t]
+              + d @ Pt @ d - 2 * st @ d + gamma * const[t + 1])
+        if pr.c is not None:
+            c0 += h * np.trace(pr.c.T @ Pt @ pr.c)
+        if pr.h is not None:
+            HP = np.einsum("jam,ab->jbm", pr.h, Pt)              # h_j' P̃ (as (j, b, m))
+            Quu += h * np.einsum("jbm,lbm->jl", HP, pr.h)
+            if pr.g is not None:
+                Qux += h * np.einsum("jbm,ibm->ji", HP, pr.g)
+            if pr.c is not None:
+                qu -= h * np.einsum("jbm,bm->j", HP, pr.c)
+        if pr.g is not None:
+            GP = np.einsum("iam,ab->ibm", pr.g, Pt)
+            Qxx += h * np.einsum("ibm,lbm->il", GP, pr.g)
+            if pr.c is not None:
+                qx -= h * np.einsum("ibm,bm->i", GP, pr.c)
+        Quu = 0.5 * (Quu + Quu.T)
+        try:
+            cho = scipy.linalg.cho_factor(Quu, lower=True)
+        except np.linalg.LinAlgError as exc:
+            raise ValueError(f"Quu is not positive definite at step {t}") from exc
+        K = scipy.linalg.cho_solve(cho, Qux)
+        kff = scipy.linalg.cho_solve(cho, qu)
+        Pk = Qxx - Qux.T @ K
+        P[t] = 0.5 * (Pk + Pk.T)
+        s[t] = qx - Qux.T @ kff
+        const[t] = c0 - qu @ kff
+        w1[t], w2[t], Quu_all[t] = kff, -K, Quu
+    if not (np.all(np.isfinite(P[0])) and np.all(np.isfinite(s[0]))):
+        raise FloatingPointError("the Riccati sweep diverged (NaN/inf in the value function)")
+    return AACSolution(h, n, w1, s, const, pr.gate, pr.k, _w2=w2, _P=P, Quu=Quu_all)
+
+
+# --------------------------------------------------------------------------------------------
+# Fast kernels
+# --------------------------------------------------------------------------------------------
+
+@_njit
+def _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, s, const, w1, K, Quu_out):  # pragma: no cover
+    """Coupled backward sweep exploiting A = A3 ⊗ I, B = B3 ⊗ I (blocks of n×n)."""
+    T, n = w1.shape
+    N = 3 * n
+    Pt = np.empty((N, N))
+    PA = np.empty((N, N))
+    AtPA = np.empty((N, N))
+    Qux = np.empty((n, N))
+    Quu = np.empty((n, n))
+    L = np.empty((n, n))
+    W = np.empty((n, N))
+    st = np.empty(N)
+    d = np.empty(N)
+    Ptd = np.empty(N)
+    qu = np.empty(n)
+    v = np.empty(n)
+    py = np.empty(N)
+    # terminal
+    for a in range(N):
+        acc = 0.0
+        for b in range(N):
+            P[T, a, b] = h * p[T, a, b]
+            acc += p[T, a, b] * y[T, b]
+        s[T, a] = h * acc
+    ct = 0.0
+    for a in range(N):
+        ct += y[T, a] * s[T, a]
+    const[T] = ct
+    for t in range(T - 1, -1, -1):
+        sg = gate[t]
+        a00, a02, a10, a12 = 1.0, h, sg * h, sg * h * h / 2   # A3 = [[1,0,h],[σh,1,σh²/2],[0,0,1]]
+        b0, b1, b2 = h * h / 2, sg * h ** 3 / 6, h
+        for a in range(N):
+            for b in range(N):
+                Pt[a, b] = gamma * P[t + 1, a, b]
+            st[a] = gamma * s[t + 1, a]
+        # d = D k, D3 = [[h,0,h²/2],[σh²/2,h,σh³/6],[0,0,h]]
+        for i in range(n):
+            k0, k1, k2 = k[t, i], k[t, n + i], k[t, 2 * n + i]
+            d[i] = h * k0 + h * h / 2 * k2
+            d[n + i] = sg * h * h / 2 * k0 + h * k1 + sg * h ** 3 / 6 * k2
+            d[2 * n + i] = h * k2
+        # PA = Pt A  (column blocks): col0 = P0 + σh P1 ; col1 = P1 ; col2 = h P0 + σh²/2 P1 + P2
+        for r in range(N):
+            for i in range(n):
+                p0, p1, p2 = Pt[r, i], Pt[r, n + i], Pt[r, 2 * n + i]
+                PA[r, i] = a00 * p0 + a10 * p1
+                PA[r, n + i] = p1
+                PA[r, 2 * n + i] = a02 * p0 + a12 * p1 + p2
+        # A'PA (row blocks of PA)
+        for i in range(n):
+            for c in range(N):
+                r0, r1, r2 = PA[i, c], PA[n + i, c], PA[2 * n + i, c]
+                AtPA[i, c] = a00 * r0 + a10 * r1
+                AtPA[n + i, c] = r1
+                AtPA[2 * n + i, c] = a02 * r0 + a12 * r1 + r2
+        # Qux = B'PA, Quu = h q + B'P B
+        for i in range(n):
+            for c in range(N):
+                Qux[i, c] = b0 * PA[i, c] + b1 * PA[n + i, c] + b2 * PA[2 * n + i, c]
+        for i in range(n):
+            for j in range(n):
+                # B'PB = Σ_ab B_a B_b P_ab (block entries)
+                acc = 0.0
+                acc += b0 * (b0 * Pt[i, j] + b1 * Pt[i, n + j] + b2 * Pt[i, 2 * n + j])
+                acc += b1 * (b0 * Pt[n + i, j] + b1 * Pt[n + i, n + j] + b2 * Pt[n + i, 2 * n + j])
+                acc += b2 * (b0 * Pt[2 * n + i, j] + b1 * Pt[2 * n + i, n + j] + b2 * Pt[2 * n + i, 2 * n + j])
+                Quu[i, j] = h * q[t, i, j] + acc
+        for i in range(n):
+            for j in range(i):
+                m = 0.5 * (Quu[i, j] + Quu[j, i])
+                Quu[i, j] = m
+                Quu[j, i] = m
+        Quu_out[t] = Quu
+        # Ptd = Pt d ; qu = B's̃ + h q ω − B'Pt d
+        for a in range(N):
+            acc = 0.0
+            for b in range(N):
+                acc += Pt[a, b] * d[b]
+            Ptd[a] = acc
+        for i in range(n):
+            acc = h * 0.0
+            for j in range(n):
+                acc += h * q[t, i, j] * omega[t, j]
+            bs = b0 * (st[i] - Ptd[i]) + b1 * (st[n + i] - Ptd[n + i]) + b2 * (st[2 * n + i] - Ptd[2 * n + i])
+            qu[i] = acc + bs
+        # Cholesky Quu = L L'
+        for i in range(n):
+            for j in range(i + 1):
+                acc = Quu[i, j]
+                for m in range(j):
+                    acc -= L[i, m] * L[j, m]
+                if i == j:
+                    if not acc > 0.0:
+                        return t  # not positive definite (or NaN): report the step
+                    L[i, i] = np.sqrt(acc)
+                else:
+                    L[i, j] = acc / L[j, j]
+        # W = L⁻¹ Qux, v = L⁻¹ qu
+        for i in range(n):
+            inv = 1.0 / L[i, i]
+            for c in range(N):
+                acc = Qux[i, c]
+                for m in range(i):
+                    acc -= L[i, m] * W[m, c]
+                W[i, c] = acc * inv
+            acc = qu[i]
+            for m in range(i):
+                acc -= L[i, m] * v[m]
+            v[i] = acc * inv
+        # K = L'⁻¹ W, kff = L'⁻¹ v
+        for i in range(n - 1, -1, -1):
+            inv = 1.0 / L[i, i]
+            for c in range(N):
+                acc = W[i, c]
+                for m in range(i + 1, n):
+                    acc -= L[m, i] * K[t, m, c]
+                K[t, i, c] = acc * inv
+            acc = v[i]
+            for m in range(i + 1, n):
+                acc -= L[m, i] * w1[t, m]
+            w1[t, i] = acc * inv
+        # P_k = h p + A'PA − W'W (symmetric), py = p y
+        for a in range(N):
+            acc = 0.0
+            for b in range(N):
+                acc += p[t, a, b] * y[t, b]
+            py[a] = acc
+        for a in range(N):
+            for b in range(a, N):
+                acc = 0.0
+                for m in range(n):
+                    acc += W[m, a] * W[m, b]
+                val = h * p[t, a, b] + 0.5 * (AtPA[a, b] + AtPA[b, a]) - acc
+                P[t, a, b] = val
+                P[t, b, a] = val
+        # s_k = h p y + A's̃ − A'Pt d − W'v ; A'z blocks: [z0 + σh z1, z1, h z0 + σh²/2 z1 + z2]
+        for i in range(n):
+            z0, z1, z2 = st[i] - Ptd[i], st[n + i] - Ptd[n + i], st[2 * n + i] - Ptd[2 * n + i]
+            s[t, i] = a00 * z0 + a10 * z1
+            s[t, n + i] = z1
+            s[t, 2 * n + i] = a02 * z0 + a12 * z1 + z2
+        for a in range(N):
+            acc = 0.0
+            for m in range(n):
+                acc += W[m, a] * v[m]
+            s[t, a] += h * py[a] - acc
+        # constant
+        c0 = gamma * const[t + 1]
+        for a in range(N):
+            c0 += h * y[t, a] * py[a] + d[a] * Ptd[a] - 2.0 * st[a] * d[a]
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += q[t, i, j] * omega[t, j]
+            c0 += h * omega[t, i] * acc
+        if CC.shape[0] == N:
+            acc = 0.0
+            for a in range(N):
+                for b in range(N):
+                    acc += Pt[a, b] * CC[b, a]
+            c0 += h * acc
+        for m in range(n):
+            c0 -= v[m] * v[m]
+        const[t] = c0
+        if not np.isfinite(c0):
+            return t
+    return -1
+
+
+@_njit
+def _sweep_separable_gains(h, gamma, p, q, gate, P, K, Quu_out):  # pragma: no cover
+    """Per-joint 3×3 Riccati recursion (gains only). p (T+1, J, 3, 3), q (T, J)."""
+    T, J = q.shape
+    for j in range(J):
+        for a in range(3):
+            for b in range(3):
+                P[T, j, a, b] = h * p[T, j, a, b]
+    for t in range(T - 1, -1, -1):
+        sg = gate[t]
+        a02, a10, a12 = h, sg * h, sg * h * h / 2
+        b0, b1, b2 = h * h / 2, sg * h ** 3 / 6, h
+        for j in range(J):
+            p00 = gamma * P[t + 1, j, 0, 0]
+            p01 = gamma * P[t + 1, j, 0, 1]
+            p02 = gamma * P[t + 1, j, 0, 2]
+            p11 = gamma * P[t + 1, j, 1, 1]
+            p12 = gamma * P[t + 1, j, 1, 2]
+            p22 = gamma * P[t + 1, j, 2, 2]
+            # PA columns (P symmetric)
+            pa00 = p00 + a10 * p01
+            pa10 = p01 + a10 * p11
+            pa20 = p02 + a10 * p12
+            pa01, pa11, pa21 = p01, p11, p12
+            pa02 = a02 * p00 + a12 * p01 + p02
+            pa12 = a02 * p01 + a12 * p11 + p12
+            pa22 = a02 * p02 + a12 * p12 + p22
+            # A'PA
+            m00 = pa00 + a10 * pa10
+            m01 = pa01 + a10 * pa11
+            m02 = pa02 + a10 * pa12
+            m11 = pa11
+            m12 = pa12
+            m22 = a02 * pa02 + a12 * pa12 + pa22
+            # Qux = B'PA (1×3), Quu = h q + B'PB
+            u0 = b0 * pa00 + b1 * pa10 + b2 * pa20
+            u1 = b0 * pa01 + b1 * pa11 + b2 * pa21
+            u2 = b0 * pa02 + b1 * pa12 + b2 * pa22
+            pb0 = p00 * b0 + p01 * b1 + p02 * b2
+            pb1 = p01 * b0 + p11 * b1 + p12 * b2
+            pb2 = p02 * b0 + p12 * b1 + p22 * b2
+            quu = h * q[t, j] + b0 * pb0 + b1 * pb1 + b2 * pb2
+            if not quu > 0.0:
+                return t
+            Quu_out[t, j] = quu
+            k0, k1, k2 = u0 / quu, u1 / quu, u2 / quu
+            K[t, j, 0] = k0
+            K[t, j, 1] = k1
+            K[t, j, 2] = k2
+            P[t, j, 0, 0] = h * p[t, j, 0, 0] + m00 - u0 * k0
+            v01 = h * 0.5 * (p[t, j, 0, 1] + p[t, j, 1, 0]) + m01 - u0 * k1
+            v02 = h * 0.5 * (p[t, j, 0, 2] + p[t, j, 2, 0]) + m02 - u0 * k2
+            v12 = h * 0.5 * (p[t, j, 1, 2] + p[t, j, 2, 1]) + m12 - u1 * k2
+            P[t, j, 0, 1] = v01
+            P[t, j, 1, 0] = v01
+            P[t, j, 0, 2] = v02
+            P[t, j, 2, 0] = v02
+            P[t, j, 1, 2] = v12
+            P[t, j, 2, 1] = v12
+            P[t, j, 1, 1] = h * p[t, j, 1, 1] + m11 - u1 * k1
+            P[t, j, 2, 2] = h * p[t, j, 2, 2] + m22 - u2 * k2
+    return -1
+
+
+@_njit
+def _sweep_separable_feedforward(h, gamma, p, q, y, omega, k, gate, c, P, K, Quu, s, const, kff):  # pragma: no cover
+    """Feed-forward pass (s, constant, kff) given the gains. Per-joint order, J ∈ {1, n}."""
+    T, n = omega.shape
+    J = q.shape[1]
+    ct = 0.0
+    for j in range(n):
+        jj = j if J > 1 else 0
+        for a in range(3):
+            acc = 0.0
+            for b in range(3):
+                acc += p[T, jj, a, b] * y[T, j, b]
+            s[T, j, a] = h * acc
+            ct += y[T, j, a] * h * acc
+    const[T] = ct
+    for t in range(T - 1, -1, -1):
+        sg = gate[t]
+        a02, a10, a12 = h, sg * h, sg * h * h / 2
+        b0, b1, b2 = h * h / 2, sg * h ** 3 / 6, h
+        c0 = gamma * const[t + 1]
+        for j in range(n):
+            jj = j if J > 1 else 0
+            s0, s1, s2 = gamma * s[t + 1, j, 0], gamma * s[t + 1, j, 1], gamma * s[t + 1, j, 2]
+            kk0, kk1, kk2 = k[t, j, 0], k[t, j, 1], k[t, j, 2]
+            d0 = h * kk0 + h * h / 2 * kk2
+            d1 = sg * h * h / 2 * kk0 + h * kk1 + sg * h ** 3 / 6 * kk2
+            d2 = h * kk2
+            p00 = gamma * P[t + 1, jj, 0, 0]
+            p01 = gamma * P[t + 1, jj, 0, 1]
+            p02 = gamma * P[t + 1, jj, 0, 2]
+            p11 = gamma * P[t + 1, jj, 1, 1]
+            p12 = gamma * P[t + 1, jj, 1, 2]
+            p22 = gamma * P[t + 1, jj, 2, 2]
+            pd0 = p00 * d0 + p01 * d1 + p02 * d2
+            pd1 = p01 * d0 + p11 * d1 + p12 * d2
+            pd2 = p02 * d0 + p12 * d1 + p22 * d2
+            z0, z1, z2 = s0 - pd0, s1 - pd1, s2 - pd2
+            qj = q[t, jj]
+            qu = b0 * z0 + b1 * z1 + b2 * z2 + h * qj * omega[t, j]
+            quu = Quu[t, jj]
+            ff = qu / quu
+            kff[t, j] = ff
+            k0, k1, k2 = K[t, jj, 0], K[t, jj, 1], K[t, jj, 2]
+            py0 = p[t, jj, 0, 0] * y[t, j, 0] + p[t, jj, 0, 1] * y[t, j, 1] + p[t, jj, 0, 2] * y[t, j, 2]
+            py1 = p[t, jj, 1, 0] * y[t, j, 0] + p[t, jj, 1, 1] * y[t, j, 1] + p[t, jj, 1, 2] * y[t, j, 2]
+            py2 = p[t, jj, 2, 0] * y[t, j, 0] + p[t, jj, 2, 1] * y[t, j, 1] + p[t, jj, 2, 2] * y[t, j, 2]
+            # s_k = h p y + A'z − Qux' kff, Qux' = quu K'
+            s[t, j, 0] = h * py0 + z0 + a10 * z1 - quu * k0 * ff
+            s[t, j, 1] = h * py1 + z1 - quu * k1 * ff
+            s[t, j, 2] = h * py2 + a02 * z0 + a12 * z1 + z2 - quu * k2 * ff
+            c0 += (h * (y[t, j, 0] * py0 + y[t, j, 1] * py1 + y[t, j, 2] * py2)
+                   + h * qj * omega[t, j] * omega[t, j]
+                   + d0 * pd0 + d1 * pd1 + d2 * pd2 - 2.0 * (s0 * d0 + s1 * d1 + s2 * d2) - qu * ff)
+            cj0, cj1, cj2 = c[j, 0], c[j, 1], c[j, 2]
+            if cj0 != 0.0 or cj1 != 0.0 or cj2 != 0.0:
+                c0 += h * (cj0 * (p00 * cj0 + p01 * cj1 + p02 * cj2)
+                           + cj1 * (p01 * cj0 + p11 * cj1 + p12 * cj2)
+                           + cj2 * (p02 * cj0 + p12 * cj1 + p22 * cj2))
+        const[t] = c0
+        if not np.isfinite(c0):
+            return t
+    return -1
+
+
+def _stacked(arr_joint: np.ndarray, n: int) -> np.ndarray:
+    """(T, n, 3) per-joint order → (T, 3n) stacked order."""
+    return np.ascontiguousarray(np.swapaxes(arr_joint, 1, 2)).reshape(arr_joint.shape[0], 3 * n)
+
+
+def _solve_separable(pr: SeparableAACProblem) -> AACSolution:
+    T, n, h = pr.steps, pr.n, pr.dt
+    gamma = discount_factor(h, pr.discount)
+    J = pr.q.shape[1]
+    P = np.empty((T + 1, J, 3, 3))
+    K = np.empty((T, J, 3))
+    Quu = np.empty((T, J))
+    bad = _sweep_separable_gains(h, gamma, pr.p, pr.q, pr.gate, P, K, Quu)
+    if bad >= 0 or not np.all(np.isfinite(P[0])):
+        raise FloatingPointError(f"the Riccati sweep diverged at step {bad}")
+    sol = AACSolution(h, n, np.empty((T, n)), np.empty(0), np.empty(T + 1), pr.gate,
+                      _stacked(pr.k, n), K_joint=K, P_joint=P, Quu=Quu)
+    return _feedforward_separable(pr, sol)
+
+
+def _feedforward_separable(pr: SeparableAACProblem, sol: AACSolution) -> AACSolution:
+    T, n, h = pr.steps, pr.n, pr.dt
+    gamma = discount_factor(h, pr.discount)
+    s = np.empty((T + 1, n, 3))
+    kff = np.empty((T, n))
+    const = np.empty(T + 1)
+    bad = _sweep_separable_feedforward(h, gamma, pr.p, pr.q, pr.y, pr.omega, pr.k, pr.gate, pr.c,
+                                       sol.P_joint, sol.K_joint, sol.Quu, s, const, kff)
+    if bad >= 0:
+        raise FloatingPointError(f"the feed-forward pass diverged at step {bad}")
+    return AACSolution(h, n, kff, _stacked(s, n), const, pr.gate, _stacked(pr.k, n),
+                       K_joint=sol.K_joint, P_joint=sol.P_joint, Quu=sol.Quu)
+
+
+def _solve_coupled(pr: AACProblem) -> AACSolution:
+    T, n, h = pr.steps, pr.n, pr.dt
+    N = 3 * n
+    gamma = discount_factor(h, pr.discount)
+    P = np.empty((T + 1, N, N))
+    s = np.empty((T + 1, N))
+    const = np.empty(T + 1)
+    w1 = np.empty((T, n))
+    K = np.empty((T, n, N))
+    Quu = np.empty((T, n, n))
+    CC = pr.c @ pr.c.T if pr.c is not None else np.zeros((0, 0))
+    bad = _sweep_coupled(h, gamma, pr.p, pr.q, pr.y, pr.omega, pr.k, pr.gate, CC, P, s, const, w1, K, Quu)
+    if bad >= 0:
+        raise FloatingPointError(f"the Riccati sweep failed at step {bad} (Quu not positive definite or NaN)")
+    np.negative(K, out=K)
+    return AACSolution(h, n, w1, s, const, pr.gate, pr.k, _w2=K, _P=P, Quu=Quu)
+
+
+Problem = Union[AACProblem, SeparableAACProblem]
+
+
+def solve(problem: Problem) -> AACSolution:
+    """Solve an AAC problem with the fastest applicable sweep.
+
+    A :class:`SeparableAACProblem` takes the per-joint kernel; an :class:`AACProblem` with
+    noise ``g`` or ``h`` takes :func:`solve_dense`; any other the coupled kernel.
+    """
+    if isinstance(problem, SeparableAACProblem):
+        return _solve_separable(problem)
+    if problem.g is not None or problem.h is not None:
+        return solve_dense(problem)
+    return _solve_coupled(problem)
+
+
+def retarget(solution: AACSolution, problem: Problem) -> AACSolution:
+    """Re-run only the feed-forward pass for a problem that differs from the solved one in
+    ``y``, ``ω``, ``k`` or ``c`` only (same dt, weights, gate and discount: same gains).
+
+    The caller vouches that the weights are unchanged; this is what makes re-targeting cheap.
+    """
+    if isinstance(problem, SeparableAACProblem) and solution.separable:
+        return _feedforward_separable(problem, solution)
+    # Coupled: the feed-forward recursion needs P and K only (see module docstring).
+    pr = problem.to_coupled() if isinstance(problem, SeparableAACProblem) else problem
+    if pr.g is not None or pr.h is not None:
+        return solve_dense(pr)
+    T, n, h = pr.steps, pr.n, pr.dt
+    gamma = discount_factor(h, pr.discount)
+    P, w2 = solution.P, solution.w2
+    s = np.empty((T + 1, 3 * n))
+    const = np.empty(T + 1)
+    w1 = np.empty((T, n))
+    s[T] = h * pr.p[T] @ pr.y[T]
+    const[T] = pr.y[T] @ s[T]
+    CC = pr.c @ pr.c.T if pr.c is not None else None
+    for t in range(T - 1, -1, -1):
+        A, B, D = zoh(h, n, pr.gate[t])
+        Pt, st = gamma * P[t + 1], gamma * s[t + 1]
+        d = D @ pr.k[t]
+        z = st - Pt @ d
+        Quu = solution.Quu[t]
+        qu = B.T @ z + h * pr.q[t] @ pr.omega[t]
+        kff = np.linalg.solve(Quu, qu)
+        py = pr.p[t] @ pr.y[t]
+        s[t] = h * py + A.T @ z + w2[t].T @ (Quu @ kff)   # −Qux'kff = w2'·Quu·kff
+        c0 = (h * pr.y[t] @ py + h * pr.omega[t] @ pr.q[t] @ pr.omega[t] + d @ Pt @ d
+              - 2 * st @ d + gamma * const[t + 1] - qu @ kff)
+        if CC is not None:
+            c0 += h * np.sum(Pt * CC)
+        const[t], w1[t] = c0, kff
+    return AACSolution(h, n, w1, s, const, pr.gate, pr.k, _w2=w2, _P=P, Quu=solution.Quu)
+
+
+# --------------------------------------------------------------------------------------------
+# The paper's reach problem and the holding regulator
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ReachWeights:
+    """The paper's weights (section VI): ``p`` on angles / integrals / velocities in the task
+    window (zero in flight), ``q`` on accelerations throughout. Units: p_angle in 1/(rad²·s),
+    q in s³/rad² — only ratios matter for the policy, scale for the value."""
+
+    p_angle: float = 2.0e5
+    p_integral: float = 500.0
+    p_velocity: float = 500.0
+    q: float = 1.0
+
+    def p_joint(self) -> np.ndarray:
+        """Per-joint 3×3 window weight, order [θ, θ̄, θ̇]."""
+        return np.diag([self.p_angle, self.p_integral, self.p_velocity])
+
+    def validate(self) -> None:
+        for name in ("p_angle", "p_integral", "p_velocity"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if not (np.isfinite(self.q) and self.q > 0):
+            raise ValueError(f"q must be a finite number > 0 (positive definite), got {self.q!r}")
+
+
+@dataclass
+class ReachSchedule:
+    """Per-step schedule of a multi-point goal: which steps are in a task window and the
+    target angles ξ_k in force at each step."""
+
+    dt: float
+    steps: int              # T
+    in_window: np.ndarray   # (T+1,) bool
+    xi: np.ndarray          # (T+1, n)
+
+    @property
+    def gate(self) -> np.ndarray:
+        """σ_k for the control steps (T,)."""
+        return self.in_window[:-1].astype(float)
+
+
+def reach_schedule(targets: np.ndarray, times: np.ndarray, window: float, dt: float) -> ReachSchedule:
+    """Schedule of target pairs ``(ξ_i, t_i)``: point i is in force until ``t_i + window``;
+    steps with ``t_i ≤ t ≤ t_i + window`` are in its task window. The horizon ends at
+    ``t_last + window`` and must be a whole number of steps.
+    """
+    targets = np.atleast_2d(np.asarray(targets, float))
+    times = np.atleast_1d(np.asarray(times, float))
+    if targets.shape[0] != times.shape[0] or targets.shape[0] == 0:
+        raise ValueError(f"{targets.shape[0]} targets but {times.shape[0]} times")
+    _finite("targets", targets)
+    _finite("times", times)
+    if window < 0 or not np.isfinite(window):
+        raise ValueError(f"task window must be >= 0 s, got {window!r}")
+    if times[0] < 0 or np.any(np.diff(times) <= 0):
+        raise ValueError("target times must be non-negative and strictly increasing")
+    T = steps_for(times[-1] + window, dt)
+    t = np.arange(T + 1) * dt
+    eps = 1e-9
+    seg = np.searchsorted(times + window + eps, t, side="left")   # first i with t <= t_i + window
+    seg = np.minimum(seg, len(times) - 1)
+    in_window = t >= times[seg] - eps
+    return ReachSchedule(dt, T, in_window, targets[seg])
+
+
+def reach_problem(targets: np.ndarray, times: np.ndarray, dt: float = 1e-3, window: float = 0.3,
+                  weights: ReachWeights = ReachWeights(), noise_c: float | np.ndarray = 0.0,
+                  discount: Optional[float] = None) -> SeparableAACProblem:
+    """The paper's point-to-point problem as a separable AAC problem.
+
+    Parameters
+    ----------
+    targets : (P, n) array
+        Target joint angles ξ_i (rad).
+    times : (P,) array
+        Time t_i (s, from the plan start) at which ξ_i must be reached.
+    dt, window : float
+        Step and task-window length (s).
+    weights : ReachWeights
+        ``p = diag(p_angle, p_integral, p_velocity)`` per joint inside windows, 0 in flight;
+        ``q`` on accelerations.
+    noise_c : float or (n,) array
+        Additive acceleration noise per joint (enters the velocity row): changes the value
+        constant, not the gains.
+    discount : float, optional
+        λ (s).
+    """
+    weights.validate()
+    sched = reach_schedule(targets, times, window, dt)
+    n = sched.xi.shape[1]
+    T = sched.steps
+    p = np.zeros((T + 1, 1, 3, 3))
+    p[sched.in_window, 0] = weights.p_joint()
+    q = np.full((T, 1), weights.q)
+    y = np.zeros((T + 1, n, 3))
+    y[:, :, 0] = sched.xi
+    gate = sched.gate
+    k = np.zeros((T, n, 3))
+    k[:, :, 1] = -gate[:, None] * sched.xi[:-1]
+    c = np.zeros((n, 3))
+    c[:, 2] = np.broadcast_to(np.asarray(noise_c, float), (n,))
+    return SeparableAACProblem(dt, n, p, q, y, None, k, gate, discount, c, validate=False)
+
+
+def hold_gains(dt: float, weights: ReachWeights = ReachWeights()) -> np.ndarray:
+    """Steady-state (infinite-horizon) regulator for holding a posture, per joint.
+
+    Solves the discrete algebraic Riccati equation of one joint's ``[θ − ξ, θ̄, θ̇]`` chain
+    (integrator on, σ = 1) with state weight ``h·diag(p_angle, p_integral, p_velocity)`` and
+    control weight ``h·q`` (``scipy.linalg.solve_discrete_are``).
+
+    Returns
+    -------
+    K : (3,) ndarray
+        ``u_j = −K · [θ_j − ξ_j, θ̄_j, θ̇_j]`` for every joint.
+    """
+    weights.validate()
+    if weights.p_angle <= 0:
+        raise ValueError("holding needs p_angle > 0")
+    A3, B3, _ = zoh_joint(dt, 1.0)
+    B = B3[:, None]
+    Q = dt * weights.p_joint()
+    R = np.array([[dt * weights.q]])
+    P = scipy.linalg.solve_discrete_are(A3, B, Q, R)
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A3)
+    return K.ravel()
+
+
+def warm_up() -> float:
+    """Compile (or load from cache) the numba kernels on a tiny problem; returns seconds."""
+    import time
+
+    t0 = time.perf_counter()
+    pr = reach_problem(np.zeros((1, 2)), [0.01], dt=1e-3, window=0.005)
+    sol = solve(pr)
+    sol.expected_trajectory(np.zeros(6))
+    retarget(sol, pr)
+    solve(pr.to_coupled())
+    return time.perf_counter() - t0
