@@ -296,7 +296,7 @@ def test_validation_errors_are_specific():
 
 
 def test_hold_gains_stabilise_and_match_dare():
-    w = R.ReachWeights()
+    w = R.HOLD_WEIGHTS
     K = R.hold_gains(1e-3, w)
     A3, B3, _ = R.zoh_joint(1e-3)
     Acl = A3 - np.outer(B3, K)

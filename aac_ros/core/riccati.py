@@ -1069,7 +1069,14 @@ def reach_problem(targets: np.ndarray, times: np.ndarray, dt: float = 1e-3, wind
     return SeparableAACProblem(dt, n, p, q, y, None, k, gate, discount, c, validate=False)
 
 
-def hold_gains(dt: float, weights: ReachWeights = ReachWeights()) -> np.ndarray:
+#: Default weights of the holding regulator: the paper's angle/velocity weights, but a much larger
+#: integral weight than the paper's 500 — with 500 the integral mode of the steady-state loop
+#: has a 20 s time constant (pole at −0.05 /s), so a transient leaves a slowly decaying offset;
+#: 1e6 puts it at −2.25 /s.
+HOLD_WEIGHTS = ReachWeights(p_angle=2.0e5, p_integral=1.0e6, p_velocity=500.0, q=1.0)
+
+
+def hold_gains(dt: float, weights: ReachWeights = HOLD_WEIGHTS) -> np.ndarray:
     """Steady-state (infinite-horizon) regulator for holding a posture, per joint.
 
     Solves the discrete algebraic Riccati equation of one joint's ``[θ − ξ, θ̄, θ̇]`` chain

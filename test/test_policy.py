@@ -1,0 +1,97 @@
+"""Policy message round trip and the per-tick tracker against the planner's own prediction."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from aac_ros.core import riccati as R
+from aac_ros.core.policy import Policy, PolicyTracker
+
+
+def _plan(n=3, seed=0):
+    rng = np.random.default_rng(seed)
+    targets = rng.uniform(-1, 1, (2, n))
+    pr = R.reach_problem(targets, [0.3, 0.6], dt=1e-3, window=0.1)
+    sol = R.solve(pr)
+    pol = Policy.from_solution(sol, pr.y[:, :, 0], targets[-1], plan_id=7, start_ns=12_345_000_000)
+    return pr, sol, pol
+
+
+def test_policy_array_round_trip_is_exact_and_layout_matches_docs():
+    pr, sol, pol = _plan()
+    arr = pol.to_array()
+    back = Policy.from_array(arr)
+    for name in ("w1", "w2", "xi", "gate", "final_target"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(pol, name))
+    assert (back.plan_id, back.start_sec, back.start_nanosec, back.dt) == (7, 12, 345_000_000, 1e-3)
+    n, T = pol.n, pol.steps
+    C = 3 * n + 3
+    H = 8 + n
+    # documented addressing: data[H + (k n + j) C + c]
+    k, j = 123, 2
+    assert arr[H + (k * n + j) * C + 0] == sol.w1[k, j]
+    assert arr[H + (k * n + j) * C + 1 + 2 * n + 1] == sol.w2[k, j, 2 * n + 1]
+    assert arr[H + (k * n + j) * C + 3 * n + 2] == pr.gate[k]
+    dims = Policy.layout_dims(n, T)
+    assert dims[0] == ("step", T, T * n * C) and arr.size == H + dims[0][2]
+
+
+@pytest.mark.parametrize("mutate, match", [
+    (lambda a: a[:5], "too short"),
+    (lambda a: np.concatenate([a, [0.0]]), "expected"),
+    (lambda a: np.where(np.arange(a.size) == 20, np.nan, a), "NaN"),
+    (lambda a: np.where(np.arange(a.size) == 0, 9.0, a), "version"),
+])
+def test_bad_policy_messages_are_rejected(mutate, match):
+    _, _, pol = _plan()
+    with pytest.raises(ValueError, match=match):
+        Policy.from_array(mutate(pol.to_array()))
+
+
+def test_tracker_reproduces_expected_trajectory_on_exact_double_integrator():
+    """Feeding the tracker the states of an exact ZOH plant gives the plan's mean trajectory."""
+    pr, sol, pol = _plan(n=3, seed=1)
+    n = pr.n
+    x0 = np.concatenate([np.array([0.2, -0.1, 0.05]), np.zeros(n), np.array([0.1, 0.0, -0.2])])
+    X = sol.expected_trajectory(x0)
+    tr = PolicyTracker(n, R.hold_gains(1e-3))
+    tr.set_policy(pol)
+    q, v = x0[:n].copy(), x0[2 * n:].copy()
+    h = 1e-3
+    for k in range(pol.steps):
+        u = tr.acceleration(pol.start_ns + k * 1_000_000, q, v).copy()
+        assert tr.mode == "tracking" and tr.step == k
+        np.testing.assert_allclose(tr._integral, X[k + 1, n:2 * n], atol=1e-12)
+        q, v = q + h * v + h * h / 2 * u, v + h * u
+        np.testing.assert_allclose(q, X[k + 1, :n], atol=1e-10)
+    # after the plan: hold the final target, mode switches
+    tr.acceleration(pol.start_ns + pol.steps * 1_000_000, q, v)
+    assert tr.mode == "holding"
+    np.testing.assert_array_equal(tr.hold_target, pol.final_target)
+
+
+def test_tracker_holds_without_plan_and_enters_late_plans_at_the_right_step():
+    _, _, pol = _plan()
+    tr = PolicyTracker(pol.n, R.hold_gains(1e-3))
+    q0 = np.array([0.3, 0.2, 0.1])
+    u = tr.acceleration(0, q0, np.zeros(3))
+    assert tr.mode == "holding" and np.allclose(u, 0) and np.allclose(tr.hold_target, q0)
+    # displaced from the held posture: restoring acceleration
+    u = tr.acceleration(1_000_000, q0 + 0.01, np.zeros(3))
+    assert np.all(u < 0)
+    tr.set_policy(pol)
+    tr.acceleration(pol.start_ns - 5_000_000, q0, np.zeros(3))
+    assert tr.mode == "holding"          # plan not started yet: keep holding
+    tr.acceleration(pol.start_ns + 250 * 1_000_000 + 300_000, q0, np.zeros(3))
+    assert tr.mode == "tracking" and tr.step == 250
+
+
+def test_hold_regulator_converges_on_exact_plant():
+    tr = PolicyTracker(2, R.hold_gains(1e-3))
+    target = np.array([0.5, -0.4])
+    tr.set_hold_target(target)
+    q, v, h = np.zeros(2), np.zeros(2), 1e-3
+    for k in range(6000):
+        u = tr.acceleration(k * 1_000_000, q, v).copy()
+        q, v = q + h * v + h * h / 2 * u, v + h * u
+    np.testing.assert_allclose(q, target, atol=1e-4)
