@@ -59,11 +59,16 @@ try:  # numba is a hard dependency of the package, but keep the module importabl
     import numba
 
     _njit = numba.njit(cache=True, fastmath=False, nogil=True)
+    # Re-association lets LLVM vectorise the reductions; NaN/inf semantics are kept (no
+    # 'nnan'/'ninf') so the divergence checks stay meaningful.
+    _njit_fast = numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
 except ImportError:  # pragma: no cover
     numba = None
 
     def _njit(f):
         return f
+
+    _njit_fast = _njit
 
 
 # --------------------------------------------------------------------------------------------
@@ -510,8 +515,12 @@ def solve_dense(problem: AACProblem) -> AACSolution:
     P[T] = h * pr.p[T]
     s[T] = h * pr.p[T] @ pr.y[T]
     const[T] = h * pr.y[T] @ pr.p[T] @ pr.y[T]
+    zoh_cache: dict[float, tuple] = {}
     for t in range(T - 1, -1, -1):
-        A, B, D = zoh(h, n, pr.gate[t])
+        sigma = float(pr.gate[t])
+        if sigma not in zoh_cache:
+            zoh_cache[sigma] = zoh(h, n, sigma)
+        A, B, D = zoh_cache[sigma]
         Pt, st = gamma * P[t + 1], gamma * s[t + 1]
         d = D @ pr.k[t]
         Quu = h * pr.q[t] + B.T @ Pt @ B
@@ -556,7 +565,7 @@ def solve_dense(problem: AACProblem) -> AACSolution:
 # Fast kernels
 # --------------------------------------------------------------------------------------------
 
-@_njit
+@_njit_fast
 def _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, s, const, w1, K, Quu_out):  # pragma: no cover
     """Coupled backward sweep exploiting A = A3 ⊗ I, B = B3 ⊗ I (blocks of n×n)."""
     T, n = w1.shape
@@ -566,8 +575,8 @@ def _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, s, const, w1, K, Qu
     AtPA = np.empty((N, N))
     Qux = np.empty((n, N))
     Quu = np.empty((n, n))
-    L = np.empty((n, n))
-    W = np.empty((n, N))
+    Rhs = np.empty((n, N + 1))
+    WtW = np.empty((N, N))
     st = np.empty(N)
     d = np.empty(N)
     Ptd = np.empty(N)
@@ -643,42 +652,25 @@ def _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, s, const, w1, K, Qu
                 acc += h * q[t, i, j] * omega[t, j]
             bs = b0 * (st[i] - Ptd[i]) + b1 * (st[n + i] - Ptd[n + i]) + b2 * (st[2 * n + i] - Ptd[2 * n + i])
             qu[i] = acc + bs
-        # Cholesky Quu = L L'
+        # [K | kff] = Quu⁻¹ [Qux | qu]  (LAPACK: BLAS-3 for the large-n case); Quu is PD when
+        # q is (validated) and P̃ is PSD — checked through the pivots below.
         for i in range(n):
-            for j in range(i + 1):
-                acc = Quu[i, j]
-                for m in range(j):
-                    acc -= L[i, m] * L[j, m]
-                if i == j:
-                    if not acc > 0.0:
-                        return t  # not positive definite (or NaN): report the step
-                    L[i, i] = np.sqrt(acc)
-                else:
-                    L[i, j] = acc / L[j, j]
-        # W = L⁻¹ Qux, v = L⁻¹ qu
+            for c in range(N):
+                Rhs[i, c] = Qux[i, c]
+            Rhs[i, N] = qu[i]
+        Sol = np.linalg.solve(Quu, Rhs)
         for i in range(n):
-            inv = 1.0 / L[i, i]
             for c in range(N):
-                acc = Qux[i, c]
-                for m in range(i):
-                    acc -= L[i, m] * W[m, c]
-                W[i, c] = acc * inv
-            acc = qu[i]
-            for m in range(i):
-                acc -= L[i, m] * v[m]
-            v[i] = acc * inv
-        # K = L'⁻¹ W, kff = L'⁻¹ v
-        for i in range(n - 1, -1, -1):
-            inv = 1.0 / L[i, i]
-            for c in range(N):
-                acc = W[i, c]
-                for m in range(i + 1, n):
-                    acc -= L[m, i] * K[t, m, c]
-                K[t, i, c] = acc * inv
-            acc = v[i]
-            for m in range(i + 1, n):
-                acc -= L[m, i] * w1[t, m]
-            w1[t, i] = acc * inv
+                K[t, i, c] = Sol[i, c]
+            w1[t, i] = Sol[i, N]
+            v[i] = Sol[i, N]
+        # Qux' K = Qux' Quu⁻¹ Qux : the O(N² n) product, BLAS dgemm
+        np.dot(Qux.T, K[t], WtW)
+        qk = 0.0
+        for i in range(n):
+            qk += qu[i] * v[i]
+        if not (qk >= 0.0):
+            return t  # qu' Quu⁻¹ qu < 0 (or NaN): Quu not positive definite
         # P_k = h p + A'PA − W'W (symmetric), py = p y
         for a in range(N):
             acc = 0.0
@@ -687,10 +679,7 @@ def _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, s, const, w1, K, Qu
             py[a] = acc
         for a in range(N):
             for b in range(a, N):
-                acc = 0.0
-                for m in range(n):
-                    acc += W[m, a] * W[m, b]
-                val = h * p[t, a, b] + 0.5 * (AtPA[a, b] + AtPA[b, a]) - acc
+                val = h * p[t, a, b] + 0.5 * (AtPA[a, b] + AtPA[b, a]) - WtW[a, b]
                 P[t, a, b] = val
                 P[t, b, a] = val
         # s_k = h p y + A's̃ − A'Pt d − W'v ; A'z blocks: [z0 + σh z1, z1, h z0 + σh²/2 z1 + z2]
@@ -702,7 +691,7 @@ def _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, s, const, w1, K, Qu
         for a in range(N):
             acc = 0.0
             for m in range(n):
-                acc += W[m, a] * v[m]
+                acc += Qux[m, a] * v[m]
             s[t, a] += h * py[a] - acc
         # constant
         c0 = gamma * const[t + 1]
@@ -719,9 +708,7 @@ def _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, s, const, w1, K, Qu
                 for b in range(N):
                     acc += Pt[a, b] * CC[b, a]
             c0 += h * acc
-        for m in range(n):
-            c0 -= v[m] * v[m]
-        const[t] = c0
+        const[t] = c0 - qk
         if not np.isfinite(c0):
             return t
     return -1
