@@ -1,0 +1,435 @@
+"""Rigid-body model of an arm: a URDF loaded into Pinocchio (revolute joints only).
+
+Sign conventions (see ``docs/CONTRACT.md``): the equation of motion is
+
+.. math:: M(\\theta)\\,\\ddot\\theta + C(\\theta,\\dot\\theta)\\,\\dot\\theta + g(\\theta) = \\tau ,
+
+Pinocchio's ``rnea(q, v, a) = M a + C v + g``; the paper's ``N = -(C v + g)`` so the paper's
+feedback-linearising torque ``tau = M u - N`` is ``rnea(q, v, u)``.
+
+Everything is in SI units: angles rad, angular velocities rad/s, accelerations rad/s², torques
+N·m, lengths m, energies J. Positions are expressed in the URDF's root frame (for the default
+human arm: shoulder at the origin, x forward, y left, z up, gravity −z).
+"""
+from __future__ import annotations
+
+import os
+import xml.etree.ElementTree as ET
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from aac_ros.errors import UserError
+
+__all__ = ["ArmModel", "TorqueMap", "IKError", "REVOLUTE_JOINT_TYPES"]
+
+#: Pinocchio joint models accepted as "revolute" (one rotational DOF, nq == nv == 1).
+REVOLUTE_JOINT_TYPES = frozenset(
+    {"JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned"})
+
+
+class IKError(ValueError):
+    """Inverse kinematics failed: the hand target is out of reach (or blocked by joint limits)."""
+
+
+def _joint_kind(shortname: str) -> str:
+    """Readable kind of a Pinocchio joint model, e.g. ``'prismatic, PY'``."""
+    short = shortname.replace("JointModel", "")
+    for key, word in (("Prismatic", "prismatic"), ("P", "prismatic"), ("FreeFlyer", "free-flyer"),
+                      ("Spherical", "spherical"), ("Planar", "planar"), ("Mimic", "mimic"),
+                      ("Composite", "composite")):
+        if short.startswith(key):
+            return f"{word}, {short}"
+    return short
+
+
+def _vec(x, n: int, what: str) -> np.ndarray:
+    """``x`` as a contiguous float64 vector of length ``n`` (else ValueError naming ``what``)."""
+    a = np.ascontiguousarray(x, dtype=np.float64)
+    if a.shape != (n,):
+        raise ValueError(f"{what}: expected shape ({n},), got {a.shape}")
+    return a
+
+
+def _read_urdf(path: Path) -> tuple[str, list[str]]:
+    """Read a URDF file; turn ``continuous`` joints into ``revolute`` ones with infinite range.
+
+    Returns the (possibly rewritten) XML text and the names of the continuous joints. A file
+    that is missing or not well-formed XML raises :class:`UserError` naming the file.
+    """
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise UserError(f"cannot read URDF file {str(path)!r}: {exc.strerror or exc}") from None
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as exc:
+        raise UserError(f"URDF file {str(path)!r} is not valid XML: {exc}") from None
+    if root.tag != "robot":
+        raise UserError(f"URDF file {str(path)!r}: root element is <{root.tag}>, not <robot>")
+    continuous: list[str] = []
+    for joint in root.iter("joint"):
+        if joint.get("type") == "continuous":
+            continuous.append(joint.get("name", "?"))
+            joint.set("type", "revolute")
+            limit = joint.find("limit")
+            if limit is None:
+                limit = ET.SubElement(joint, "limit")
+            # Placeholders: replaced by ±inf after Pinocchio has built the model.
+            limit.set("lower", "-1e9")
+            limit.set("upper", "1e9")
+            limit.set("effort", limit.get("effort", "0"))
+            limit.set("velocity", limit.get("velocity", "0"))
+    if continuous:
+        text = ET.tostring(root, encoding="unicode")
+    return text, continuous
+
+
+class ArmModel:
+    """An arm with ``n`` revolute joints, loaded from a URDF into Pinocchio.
+
+    Use :meth:`from_urdf` (any URDF whose movable joints are revolute or continuous, the others
+    possibly locked with ``locked_joints``) or :meth:`default` (the 7-DOF human arm of the
+    paper, ``config/human_arm.urdf``).
+
+    Attributes
+    ----------
+    n : int
+        Number of joints (``nq == nv == n``).
+    joint_names : list[str]
+        Joint names in the order of ``q``.
+    position_lower, position_upper : ndarray, shape (n,)
+        Joint position limits (rad) from the URDF; ±inf for continuous joints.
+    effort_limit : ndarray, shape (n,)
+        Torque limits (N·m) from the URDF; ``inf`` where the URDF gives 0 (no limit).
+    velocity_limit : ndarray, shape (n,)
+        Velocity limits (rad/s) from the URDF; ``inf`` where the URDF gives 0.
+    hand_frame : str
+        Name of the Pinocchio frame used as the hand (end effector).
+    model : pinocchio.Model
+        The underlying Pinocchio model (fixed base, gravity ``(0, 0, -9.81)`` m/s²).
+    """
+
+    def __init__(self, model: pin.Model, hand_frame: str | None = None,
+                 source: str = "<pinocchio.Model>") -> None:
+        bad = [(model.names[i], model.joints[i].shortname()) for i in range(1, model.njoints)
+               if model.joints[i].shortname() not in REVOLUTE_JOINT_TYPES]
+        if bad:
+            desc = ", ".join(f"{name!r} ({_joint_kind(kind)})" for name, kind in bad)
+            raise ValueError(
+                f"{source}: only revolute/continuous joints are supported; found {desc} "
+                f"(lock them with locked_joints=[...])")
+        if model.nq != model.nv or model.nq == 0:
+            raise ValueError(f"{source}: need nq == nv > 0, got nq={model.nq}, nv={model.nv}")
+        self.model: pin.Model = model
+        self.data: pin.Data = model.createData()
+        self.source = source
+        self.n: int = int(model.nv)
+        self.joint_names: list[str] = [str(model.names[i]) for i in range(1, model.njoints)]
+        self.position_lower = np.array(model.lowerPositionLimit, dtype=np.float64)
+        self.position_upper = np.array(model.upperPositionLimit, dtype=np.float64)
+        eff = np.array(model.effortLimit, dtype=np.float64)
+        vel = np.array(model.velocityLimit, dtype=np.float64)
+        self.effort_limit = np.where(eff > 0, eff, np.inf)
+        self.velocity_limit = np.where(vel > 0, vel, np.inf)
+        if hand_frame is None:
+            hand_frame = self._default_hand_frame()
+        if not model.existFrame(hand_frame):
+            names = [f.name for f in model.frames]
+            raise ValueError(
+                f"{source}: no frame named {hand_frame!r} (frames: {', '.join(names)})")
+        self.hand_frame: str = hand_frame
+        self.hand_frame_id: int = int(model.getFrameId(hand_frame))
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_urdf(cls, path: str | os.PathLike, hand_frame: str | None = None, *,
+                  locked_joints: Sequence[str] | Mapping[str, float] | None = None,
+                  ) -> "ArmModel":
+        """Load a URDF (fixed base).
+
+        Parameters
+        ----------
+        path : str or PathLike
+            URDF file. Meshes are not loaded (only kinematics and inertias are needed).
+        hand_frame : str, optional
+            Frame used as the hand. Default: a frame named ``"hand"`` if there is one, else the
+            last body (link) frame of the model.
+        locked_joints : sequence of str or mapping str -> float, optional
+            Joints removed from the model (``pinocchio.buildReducedModel``), locked at the given
+            position (a mapping) or at their neutral position (a sequence) — e.g. the prismatic
+            fingers of a gripper.
+
+        Raises
+        ------
+        UserError
+            The file is missing or does not parse as a URDF (the message names the file).
+        ValueError
+            The model has non-revolute joints that are not locked, an unknown locked joint or
+            an unknown ``hand_frame``.
+        """
+        p = Path(path)
+        text, continuous = _read_urdf(p)
+        try:
+            model = pin.buildModelFromXML(text)
+        except (ValueError, RuntimeError) as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise UserError(f"URDF file {str(p)!r} does not parse: {first}") from None
+        for name in continuous:
+            if model.existJointName(name):
+                j = model.joints[model.getJointId(name)]
+                model.lowerPositionLimit[j.idx_q] = -np.inf
+                model.upperPositionLimit[j.idx_q] = np.inf
+        if locked_joints:
+            if isinstance(locked_joints, Mapping):
+                items = list(locked_joints.items())
+            else:
+                items = [(name, None) for name in locked_joints]
+            q_ref = pin.neutral(model)
+            ids = []
+            for name, value in items:
+                if not model.existJointName(name):
+                    raise ValueError(f"{p}: locked joint {name!r} is not in the model")
+                jid = model.getJointId(name)
+                if value is not None:
+                    j = model.joints[jid]
+                    if j.nq != 1:
+                        raise ValueError(f"{p}: locked joint {name!r} has nq={j.nq}; give no value")
+                    q_ref[j.idx_q] = float(value)
+                ids.append(jid)
+            model = pin.buildReducedModel(model, ids, q_ref)
+        return cls(model, hand_frame, source=str(p))
+
+    @classmethod
+    def default(cls) -> "ArmModel":
+        """The paper's 7-DOF right human arm (``config/human_arm.urdf``, hand frame ``hand``)."""
+        from aac_ros.paths import config_path
+
+        return cls.from_urdf(config_path("human_arm.urdf"), "hand")
+
+    def _default_hand_frame(self) -> str:
+        model = self.model
+        if model.existFrame("hand"):
+            return "hand"
+        bodies = [f.name for f in model.frames if f.type == pin.FrameType.BODY]
+        if not bodies:
+            return str(model.frames[len(model.frames) - 1].name)
+        return str(bodies[-1])
+
+    def __repr__(self) -> str:
+        return f"ArmModel({self.source!r}, n={self.n}, hand_frame={self.hand_frame!r})"
+
+    # ------------------------------------------------------------------ dynamics
+    def mass_matrix(self, q) -> np.ndarray:
+        """Joint-space inertia matrix :math:`M(\\theta)` (kg·m²), shape (n, n), symmetric.
+
+        Pinocchio's CRBA fills the upper triangle; the lower one is mirrored here.
+        """
+        q = _vec(q, self.n, "q")
+        m = pin.crba(self.model, self.data, q)
+        return np.triu(m) + np.triu(m, 1).T
+
+    def nonlinear_effects(self, q, v) -> np.ndarray:
+        """:math:`C(\\theta,\\dot\\theta)\\dot\\theta + g(\\theta)` (N·m): ``rnea(q, v, 0)``, = −N."""
+        return pin.nonLinearEffects(self.model, self.data, _vec(q, self.n, "q"),
+                                    _vec(v, self.n, "v")).copy()
+
+    def gravity_torque(self, q) -> np.ndarray:
+        """Gravity torque :math:`g(\\theta)` (N·m): the torque holding the arm still at ``q``."""
+        return pin.computeGeneralizedGravity(self.model, self.data, _vec(q, self.n, "q")).copy()
+
+    def inverse_dynamics(self, q, v, a) -> np.ndarray:
+        """:math:`\\tau = M(\\theta) a + C\\dot\\theta + g` (N·m), RNEA: the paper's ``M a − N``."""
+        return pin.rnea(self.model, self.data, _vec(q, self.n, "q"), _vec(v, self.n, "v"),
+                        _vec(a, self.n, "a")).copy()
+
+    def forward_dynamics(self, q, v, tau) -> np.ndarray:
+        """:math:`\\ddot\\theta = M^{-1}(\\tau - C\\dot\\theta - g)` (rad/s²) (ABA)."""
+        return pin.aba(self.model, self.data, _vec(q, self.n, "q"), _vec(v, self.n, "v"),
+                       _vec(tau, self.n, "tau")).copy()
+
+    def kinetic_energy(self, q, v) -> float:
+        """:math:`T = \\tfrac12 \\dot\\theta^\\top M(\\theta) \\dot\\theta` (J)."""
+        return float(pin.computeKineticEnergy(self.model, self.data, _vec(q, self.n, "q"),
+                                              _vec(v, self.n, "v")))
+
+    def potential_energy(self, q) -> float:
+        """:math:`V = -\\sum_i m_i\\, \\mathbf g \\cdot c_i(\\theta)` (J), 0 at the root's height."""
+        return float(pin.computePotentialEnergy(self.model, self.data, _vec(q, self.n, "q")))
+
+    # ------------------------------------------------------------------ kinematics
+    def hand_position(self, q) -> np.ndarray:
+        """Position of the hand frame in the root (world) frame (m), shape (3,)."""
+        q = _vec(q, self.n, "q")
+        pin.forwardKinematics(self.model, self.data, q)
+        return pin.updateFramePlacement(self.model, self.data,
+                                        self.hand_frame_id).translation.copy()
+
+    def hand_jacobian(self, q) -> np.ndarray:
+        """Linear Jacobian of the hand point, ``d hand_position / d q`` (m/rad), shape (3, n).
+
+        Frame ``LOCAL_WORLD_ALIGNED``: velocity of the hand origin expressed in world axes.
+        """
+        q = _vec(q, self.n, "q")
+        j = pin.computeFrameJacobian(self.model, self.data, q, self.hand_frame_id,
+                                     pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        return np.array(j[:3], dtype=np.float64)
+
+    def clip_to_limits(self, q) -> np.ndarray:
+        """``q`` clipped to ``[position_lower, position_upper]`` (a new array)."""
+        return np.clip(_vec(q, self.n, "q"), self.position_lower, self.position_upper)
+
+    def inverse_kinematics(self, target_xyz, q_posture, *, posture_weight: float = 1e-3,
+                           tol: float = 1e-4, max_iter: int = 500) -> np.ndarray:
+        """Joint angles that put the hand at ``target_xyz``, preferring ``q_posture``.
+
+        Damped least squares with the posture in the null space of the hand Jacobian: with
+        :math:`e = x^* - x(\\theta)`, :math:`J = \\partial x/\\partial\\theta` (3 × n),
+
+        .. math::
+            \\Delta\\theta = J^\\top (J J^\\top + w I)^{-1} e
+                           + (I - J^{+} J)(\\theta_p - \\theta),
+            \\qquad \\theta \\leftarrow \\operatorname{clip}(\\theta + \\Delta\\theta,
+            \\theta_{lo}, \\theta_{hi})
+
+        where :math:`w` = ``posture_weight`` (m², the Levenberg damping that keeps steps
+        bounded near singular postures) and :math:`J^{+}` the exact pseudo-inverse. At a fixed
+        point the hand error vanishes and :math:`\\theta - \\theta_p` is orthogonal to the
+        self-motion manifold: the reached posture is locally the closest one to ``q_posture``.
+        The iteration starts at ``q_posture`` (clipped to the limits) and, if it stalls, is
+        restarted from a few deterministic pseudo-random postures.
+
+        Parameters
+        ----------
+        target_xyz : array_like, shape (3,)
+            Hand target in the root frame (m).
+        q_posture : array_like, shape (n,)
+            Preferred posture (rad); also the initial guess.
+        posture_weight : float
+            Damping ``w`` (m²) of the least-squares step.
+        tol : float
+            Accepted hand position error (m).
+        max_iter : int
+            Iterations per start.
+
+        Returns
+        -------
+        ndarray, shape (n,)
+            Joint angles within the joint limits with ``|hand_position(q) - target| <= tol``.
+
+        Raises
+        ------
+        IKError
+            The target is not reached within ``tol`` (out of reach or blocked by the joint
+            limits); the message gives the closest distance found.
+        """
+        target = _vec(target_xyz, 3, "target_xyz")
+        q_p = self.clip_to_limits(q_posture)
+        if not (posture_weight >= 0 and tol > 0 and max_iter > 0):
+            raise ValueError("inverse_kinematics: need posture_weight >= 0, tol > 0, max_iter > 0")
+        if not (np.isfinite(target).all() and np.isfinite(q_p).all()):
+            raise ValueError("inverse_kinematics: target_xyz and q_posture must be finite")
+        rng = np.random.default_rng(12345)
+        best_q, best_err = q_p.copy(), np.inf
+        starts = [q_p]
+        lo = np.where(np.isfinite(self.position_lower), self.position_lower, -np.pi)
+        hi = np.where(np.isfinite(self.position_upper), self.position_upper, np.pi)
+        for _ in range(6):
+            starts.append(q_p + 0.5 * (rng.uniform(lo, hi) - q_p))
+        eye = np.eye(self.n)
+        for q0 in starts:
+            q = np.clip(q0, self.position_lower, self.position_upper)
+            stall, last = 0, np.inf
+            for _ in range(max_iter):
+                e = target - self.hand_position(q)
+                err = float(np.linalg.norm(e))
+                if err < best_err:
+                    best_q, best_err = q.copy(), err
+                if err <= tol:
+                    return q
+                stall = stall + 1 if err > last * (1 - 1e-6) else 0
+                if stall >= 30:
+                    break
+                last = min(last, err)
+                jac = self.hand_jacobian(q)
+                step = jac.T @ np.linalg.solve(jac @ jac.T + posture_weight * np.eye(3), e)
+                null = eye - np.linalg.pinv(jac, rcond=1e-6) @ jac
+                q = np.clip(q + step + 0.5 * null @ (q_p - q), self.position_lower,
+                            self.position_upper)
+            # polish the best point without the posture term (pure damped Gauss-Newton)
+        q = best_q.copy()
+        for _ in range(max_iter):
+            e = target - self.hand_position(q)
+            err = float(np.linalg.norm(e))
+            if err < best_err:
+                best_q, best_err = q.copy(), err
+            if err <= tol:
+                return q
+            jac = self.hand_jacobian(q)
+            q = np.clip(q + jac.T @ np.linalg.solve(jac @ jac.T + posture_weight * np.eye(3), e),
+                        self.position_lower, self.position_upper)
+        raise IKError(
+            f"hand target ({target[0]:.4f}, {target[1]:.4f}, {target[2]:.4f}) m not reached: "
+            f"closest hand point found is {best_err * 1e3:.1f} mm away (tolerance "
+            f"{tol * 1e3:.3g} mm); out of reach or blocked by the joint limits")
+
+
+class TorqueMap:
+    """Feedback linearisation with saturation,
+    :math:`\\tau = \\mathrm{clip}(M u + C\\dot\\theta + g, \\pm\\tau_{max})`.
+
+    This is the paper's ``tau = M(theta) u - N(theta, theta_dot)`` (Pinocchio's RNEA with
+    acceleration ``u``), clipped joint-wise to the effort limits. Meant for the 1 kHz path: it
+    owns its Pinocchio ``Data`` and output buffer; the call returns a view of that buffer (copy
+    it to keep it past the next call).
+
+    Parameters
+    ----------
+    model : ArmModel
+    effort_limit : array_like, shape (n,), optional
+        Torque limits (N·m); default ``model.effort_limit`` (inf = no limit).
+
+    Attributes
+    ----------
+    saturated_last : int
+        Number of joints clipped in the last call.
+    saturation_count : int
+        Cumulative number of clipped (call, joint) pairs.
+    """
+
+    def __init__(self, model: ArmModel, effort_limit: np.ndarray | None = None) -> None:
+        self.arm = model
+        self._model = model.model
+        self._data = model.model.createData()
+        n = model.n
+        lim = model.effort_limit if effort_limit is None else _vec(effort_limit, n, "effort_limit")
+        if np.any(lim <= 0) or np.any(np.isnan(lim)):
+            raise ValueError("TorqueMap: effort_limit must be > 0 (inf for no limit)")
+        self.effort_limit = np.array(lim, dtype=np.float64)
+        self._lo = -self.effort_limit
+        self._hi = self.effort_limit.copy()
+        self._tau = np.zeros(n)
+        self._mask = np.zeros(n, dtype=bool)
+        self._mask2 = np.zeros(n, dtype=bool)
+        self.saturated_last: int = 0
+        self.saturation_count: int = 0
+
+    def __call__(self, q, v, u) -> np.ndarray:
+        """Saturated torque (N·m) at state ``(q, v)`` for the acceleration ``u`` (rad/s²)."""
+        raw = pin.rnea(self._model, self._data, q, v, u)
+        tau = self._tau
+        np.greater(raw, self._hi, out=self._mask)
+        np.less(raw, self._lo, out=self._mask2)
+        np.logical_or(self._mask, self._mask2, out=self._mask)
+        np.clip(raw, self._lo, self._hi, out=tau)
+        k = int(np.count_nonzero(self._mask))
+        self.saturated_last = k
+        self.saturation_count += k
+        return tau
+
+    def reset_counts(self) -> None:
+        """Zero ``saturated_last`` and ``saturation_count``."""
+        self.saturated_last = 0
+        self.saturation_count = 0
