@@ -385,11 +385,19 @@ class TorqueMap:
     owns its Pinocchio ``Data`` and output buffer; the call returns a view of that buffer (copy
     it to keep it past the next call).
 
+    With ``midstep_dt = h > 0`` the torque is evaluated at the mid-step state of the planner's
+    zero-order-hold model, ``(q + h/2 v + h²/8 u, v + h/2 u)``, instead of at the measured
+    state: a torque held over the step then produces the mean acceleration ``u`` to O(h²)
+    instead of O(h) (gravity and inertia change within the step; on the human arm's light
+    wrist this is the dominant error — see README "Feedback linearisation at mid-step").
+
     Parameters
     ----------
     model : ArmModel
     effort_limit : array_like, shape (n,), optional
         Torque limits (N·m); default ``model.effort_limit`` (inf = no limit).
+    midstep_dt : float
+        Control period h (s) for the mid-step evaluation; 0 evaluates at the measured state.
 
     Attributes
     ----------
@@ -399,7 +407,11 @@ class TorqueMap:
         Cumulative number of clipped (call, joint) pairs.
     """
 
-    def __init__(self, model: ArmModel, effort_limit: np.ndarray | None = None) -> None:
+    def __init__(self, model: ArmModel, effort_limit: np.ndarray | None = None,
+                 midstep_dt: float = 0.0) -> None:
+        if not (np.isfinite(midstep_dt) and midstep_dt >= 0):
+            raise ValueError(f"TorqueMap: midstep_dt must be >= 0 s, got {midstep_dt!r}")
+        self.midstep_dt = float(midstep_dt)
         self.arm = model
         self._model = model.model
         self._data = model.model.createData()
@@ -411,6 +423,8 @@ class TorqueMap:
         self._lo = -self.effort_limit
         self._hi = self.effort_limit.copy()
         self._tau = np.zeros(n)
+        self._qm = np.zeros(n)
+        self._vm = np.zeros(n)
         self._mask = np.zeros(n, dtype=bool)
         self._mask2 = np.zeros(n, dtype=bool)
         self.saturated_last: int = 0
@@ -418,6 +432,16 @@ class TorqueMap:
 
     def __call__(self, q, v, u) -> np.ndarray:
         """Saturated torque (N·m) at state ``(q, v)`` for the acceleration ``u`` (rad/s²)."""
+        h = self.midstep_dt
+        if h > 0.0:
+            qm, vm = self._qm, self._vm
+            np.multiply(u, h / 4, out=qm)
+            qm += v
+            qm *= h / 2
+            qm += q                            # q + h/2 v + h²/8 u
+            np.multiply(u, h / 2, out=vm)
+            vm += v                            # v + h/2 u
+            q, v = qm, vm
         raw = pin.rnea(self._model, self._data, q, v, u)
         tau = self._tau
         np.greater(raw, self._hi, out=self._mask)
