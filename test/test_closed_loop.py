@@ -8,7 +8,7 @@ the posture inside the step), so the checks are:
   ``A x_k + B u_k + D k_k`` within 1e-6 (rad, rad/s) — the per-step statement of "follows the
   plan", which is what the ZOH model can promise;
 * whole trajectory: with the torque evaluated at the mid-step state (``TorqueMap(midstep_dt=h)``)
-  the arm stays within 1e-4 rad of the plan's mean trajectory over the whole move, and it reaches
+  the arm stays within 2e-5 rad of the plan's mean trajectory over the whole move, and it reaches
   the target to < 1 mrad; evaluated at the measured state it drifts ~1e-2 rad in flight (where
   AAC's gains are low by design) — measured here, so the README's figures stay honest.
 """
@@ -65,7 +65,7 @@ def test_feedback_linearised_loop_follows_the_plan(arm, integrator):
     r = _run(arm, integrator, midstep=True)
     assert r["saturated"] == 0
     assert r["one_step"].max() <= 1e-6, r["one_step"].max()
-    assert r["drift"].max() <= 1e-4, r["drift"].max()
+    assert r["drift"].max() <= 2e-5, r["drift"].max()
     assert np.abs(r["X"][-1, :arm.n] - r["target"]).max() < 1e-3     # the plan reaches the target
     assert np.abs(r["q"] - r["target"]).max() < 1e-3                  # and so does the arm
 
