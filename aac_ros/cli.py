@@ -27,7 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "experiment flash-hogan": ("aac_ros.experiments.flash_hogan:main",
                                "the paper's study: Table I, figures, Pareto fronts"),
     "bag info": ("aac_ros.bag.cli:info_main", "summarise a bag directory"),
-    "bag repair": ("aac_ros.bag.cli:repair_main", "rewrite metadata.yaml of a killed recording"),
+    "bag repair": ("aac_ros.bag.cli:repair_main", "recover a killed recording: rewrite the .mcap index and metadata.yaml"),
 }
 
 
