@@ -15,8 +15,13 @@ stamp="$venv/.aac_ros-installed"
 if [ ! -x "$venv/bin/python" ] || [ ! -f "$stamp" ] || [ "$here/setup.py" -nt "$stamp" ]; then
   echo "dev.sh: installing aac_ros and ROS 2 Jazzy wheels into $venv (first run takes a few minutes)" >&2
   python3 -m venv "$venv"
-  "$venv/bin/python" -m pip install -q --upgrade pip
-  "$venv/bin/python" -m pip install -q -e "$here[ros,test]"
+  log="$venv/install.log"
+  if ! { "$venv/bin/python" -m pip install --upgrade pip &&
+         "$venv/bin/python" -m pip install -e "$here[ros,test]"; } >"$log" 2>&1; then
+    tail -n 30 "$log" >&2
+    echo "dev.sh: installation failed; full log in $log" >&2
+    exit 1
+  fi
   touch "$stamp"
 fi
 # rclpy's type support and ament_index_python look up packages through the ament index that

@@ -37,7 +37,6 @@ setup(
     maintainer_email="maintainers@aac-ros.dev",
     description="Minimum Angular Acceleration Control for ROS 2 Jazzy",
     license="Apache-2.0",
-    tests_require=["pytest"],
     entry_points={
         "console_scripts": [f"{exe} = {PACKAGE}.nodes.{exe}:main" for exe in EXECUTABLES]
         + ["aac-ros = aac_ros.cli:main"],
