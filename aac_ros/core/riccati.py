@@ -39,9 +39,12 @@ Three solvers, one contract:
 
 * :func:`solve_dense` — a straightforward dense numpy sweep of the formulas above; supports every
   term (noise ``g``, ``h``). It is the reference and the benchmark baseline.
-* the coupled numba kernel (full ``p``, ``q``; ``c`` but no ``g``/``h``) exploits ``A = A3 ⊗ I``.
+* the coupled numba kernel (full ``p``, ``q``; ``c`` but no ``g``/``h``) exploits ``A = A3 ⊗ I``,
+  uses BLAS (dgemm) for the O(N² n) products and skips ``p`` on steps where it is zero; it
+  keeps only ``P_0`` and fills the full ``P`` (and ``Quu``) lazily on first access.
 * the separable numba kernel (a :class:`SeparableAACProblem`: per-joint 3×3 blocks, scalar
-  control per joint) — with weights shared by all joints the gains are computed once.
+  control per joint) — with weights shared by all joints the gains are computed once; gains
+  and feed-forward run in one call and ``s`` is written directly in stacked order.
 
 :func:`solve` picks the fastest applicable one. :func:`retarget` reuses the gains of a solution
 for a new target (the gains do not depend on ``y``, ``ω``, ``k``, ``c``): only the feed-forward
@@ -60,15 +63,18 @@ try:  # numba is a hard dependency of the package, but keep the module importabl
 
     _njit = numba.njit(cache=True, fastmath=False, nogil=True)
     # Re-association lets LLVM vectorise the reductions; NaN/inf semantics are kept (no
-    # 'nnan'/'ninf') so the divergence checks stay meaningful.
-    _njit_fast = numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
+    # 'nnan'/'ninf') so the divergence checks stay meaningful. The sweep kernels divide only by
+    # checked-positive pivots: the numpy error model drops the ZeroDivisionError branches that
+    # keep loops from vectorising.
+    _njit_kernel = numba.njit(cache=True, nogil=True, error_model="numpy",
+                              fastmath={"reassoc", "contract", "nsz", "arcp"})
 except ImportError:  # pragma: no cover
     numba = None
 
     def _njit(f):
         return f
 
-    _njit_fast = _njit
+    _njit_kernel = _njit
 
 
 # --------------------------------------------------------------------------------------------
@@ -380,6 +386,12 @@ class AACSolution:
 
     For a separable problem the gains are kept compact (``K_joint`` (T, J, 3) in per-joint
     order, ``P_joint`` (T+1, J, 3, 3)); ``w2`` and ``P`` expand them on first use.
+
+    The coupled kernel does not store the T+1 value Hessians (84 MB at n = 30) nor ``Quu``
+    while sweeping: it keeps ``P_0`` and, on the first access of ``P`` or ``Quu``, re-runs the
+    same sweep on the problem's arrays (kept by reference, like ``gate`` and ``k``) to fill
+    them — bit-identical to storing them the first time. Do not modify the problem's arrays in
+    place before reading ``P``.
     """
 
     dt: float
@@ -388,12 +400,15 @@ class AACSolution:
     s: np.ndarray                        # (T+1, 3n) stacked order
     const: np.ndarray                    # (T+1,)
     gate: np.ndarray                     # (T,)
-    k: np.ndarray                        # (T, 3n) drift, stacked order
+    _k: Optional[np.ndarray]             # (T, 3n) drift, stacked order (None: from _k_joint)
     _w2: Optional[np.ndarray] = None     # (T, n, 3n)
     _P: Optional[np.ndarray] = None      # (T+1, 3n, 3n)
     K_joint: Optional[np.ndarray] = None  # (T, J, 3)
     P_joint: Optional[np.ndarray] = None  # (T+1, J, 3, 3)
-    Quu: Optional[np.ndarray] = None     # (T, n, n) coupled, or (T, J) separable
+    _Quu: Optional[np.ndarray] = None    # (T, n, n) coupled, or (T, J) separable
+    _P0: Optional[np.ndarray] = field(default=None, repr=False)        # (3n, 3n) P_0 when P is lazy
+    _P_source: Optional[tuple] = field(default=None, repr=False)       # coupled sweep inputs for P
+    _k_joint: Optional[np.ndarray] = field(default=None, repr=False)   # (T, n, 3) drift, per joint
 
     @property
     def steps(self) -> int:
@@ -417,8 +432,28 @@ class AACSolution:
         return self._w2
 
     @property
+    def k(self) -> np.ndarray:
+        """Drift held over each step (T, 3n), stacked order."""
+        if self._k is None:
+            self._k = _stacked(self._k_joint, self.n)
+        return self._k
+
+    def _fill_lazy(self) -> None:
+        if self._P_source is not None and (self._P is None or self._Quu is None):
+            self._P, self._Quu = _coupled_value_hessians(self._P_source)
+
+    @property
+    def Quu(self) -> Optional[np.ndarray]:
+        """``h q + B'P̃B`` per step: (T, n, n) coupled, (T, J) separable (for the feed-forward)."""
+        if self._Quu is None:
+            self._fill_lazy()
+        return self._Quu
+
+    @property
     def P(self) -> np.ndarray:
         """Value Hessians (T+1, 3n, 3n)."""
+        if self._P is None:
+            self._fill_lazy()
         if self._P is None:
             T, n = self.steps, self.n
             perm = joint_to_state_index(n)
@@ -433,7 +468,12 @@ class AACSolution:
     def value(self, x: np.ndarray, step: int = 0) -> float:
         """Expected cost-to-go ``V_k(x)`` from state x at step k."""
         x = np.asarray(x, float)
-        return float(x @ self.P[step] @ x - 2 * self.s[step] @ x + self.const[step])
+        T = self.steps
+        if self._P is None and self._P0 is not None and step in (0, -(T + 1)):
+            Pk = self._P0                      # no need to fill the lazy P for the initial value
+        else:
+            Pk = self.P[step]
+        return float(x @ Pk @ x - 2 * self.s[step] @ x + self.const[step])
 
     def control(self, x: np.ndarray, step: int) -> np.ndarray:
         """``u_k = w1_k + w2_k x``."""
@@ -449,7 +489,10 @@ class AACSolution:
             perm = joint_to_state_index(n)
             xj = x0[perm].reshape(n, 3)
             K = np.ascontiguousarray(np.broadcast_to(self.K_joint, (T, n, 3)))
-            kj = np.ascontiguousarray(self.k[:, perm].reshape(T, n, 3))
+            if self._k_joint is not None:
+                kj = self._k_joint
+            else:
+                kj = np.ascontiguousarray(self.k[:, perm].reshape(T, n, 3))
             out = _rollout_separable(self.dt, xj, K, self.w1, kj, self.gate)
             X = np.empty((T + 1, 3 * n))
             X[:, perm] = out.reshape(T + 1, 3 * n)
@@ -558,159 +601,334 @@ def solve_dense(problem: AACProblem) -> AACSolution:
         w1[t], w2[t], Quu_all[t] = kff, -K, Quu
     if not (np.all(np.isfinite(P[0])) and np.all(np.isfinite(s[0]))):
         raise FloatingPointError("the Riccati sweep diverged (NaN/inf in the value function)")
-    return AACSolution(h, n, w1, s, const, pr.gate, pr.k, _w2=w2, _P=P, Quu=Quu_all)
+    return AACSolution(h, n, w1, s, const, pr.gate, pr.k, _w2=w2, _P=P, _Quu=Quu_all)
 
 
 # --------------------------------------------------------------------------------------------
 # Fast kernels
 # --------------------------------------------------------------------------------------------
 
-@_njit_fast
-def _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, s, const, w1, K, Quu_out):  # pragma: no cover
-    """Coupled backward sweep exploiting A = A3 ⊗ I, B = B3 ⊗ I (blocks of n×n)."""
-    T, n = w1.shape
+#: Below this many joints the coupled kernel computes A'P̃A, Qux and Quu in one fused pass over
+#: the n×n block index (fewer, longer loops); from it on, in row passes that LLVM vectorises.
+_FUSED_MAX_JOINTS = 12
+
+
+@_njit_kernel
+def _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, s, const, w1, w2, Quu_out, P0,
+                   store_P, write_gains, small):  # pragma: no cover - numba
+    """Coupled backward sweep exploiting A = A3 ⊗ I, B = B3 ⊗ I (n×n blocks of P).
+
+    Per step, with P̃ = γ P_{k+1}:
+
+    * ``PA = P̃ A`` by rows (each row of P̃ is three n-blocks), ``Qux = (B'P̃) A``,
+      ``Quu = h q + (B'P̃) B``;
+    * ``Quu = L L'`` (Cholesky; a non-positive pivot means Quu is not positive definite),
+      ``Quu⁻¹ = L⁻ᵀ L⁻¹``, ``−K = −Quu⁻¹ Qux`` (written to ``w2``), ``−Qux'K``;
+    * ``P_k = h p + A'(PA) − Qux'K`` on the upper triangle, mirrored (exactly symmetric); a
+      step whose p has a zero diagonal has p = 0 (p is PSD) and does not read p;
+      ``s_k = h p y + A'(s̃ − P̃d) − Qux' kff``, ``c_k = … − qu' kff``.
+
+    ``P`` (T+1, N, N) is written only when ``store_P`` (otherwise two N×N buffers alternate);
+    ``P0`` always receives P_0; ``Quu_out`` is written with ``P``. ``w2`` receives −K only when
+    ``write_gains``. Loop indices are
+    unsigned so that no negative-index wrap-around blocks vectorisation. Returns −1, or the
+    step at which Quu is not positive definite or the value turned NaN/inf.
+    """
+    T = w1.shape[0]
+    n = w1.shape[1]
     N = 3 * n
-    Pt = np.empty((N, N))
+    u1 = np.uint64(1)
+    nn = np.uint64(n)
+    n2 = np.uint64(2 * n)
+    NN = np.uint64(N)
+    bufA = np.empty((N, N))
+    bufB = np.empty((N, N))
     PA = np.empty((N, N))
-    AtPA = np.empty((N, N))
     Qux = np.empty((n, N))
+    brow = np.empty(N)
+    WtW = np.empty((N, N) if small else (0, 0))
+    W0 = np.empty((n, N))
+    W12 = np.empty((2 * n, 2 * n))
+    Qx0 = np.empty((n, n))
+    Qx12 = np.empty((n, 2 * n))
+    G12 = np.empty((n, 2 * n))
+    Kscratch = np.empty((n, N))
     Quu = np.empty((n, n))
-    Rhs = np.empty((n, N + 1))
-    WtW = np.empty((N, N))
+    L = np.empty((n, n))
+    Li = np.zeros((n, n))
+    Qi = np.empty((n, n))
     st = np.empty(N)
     d = np.empty(N)
     Ptd = np.empty(N)
-    qu = np.empty(n)
-    v = np.empty(n)
     py = np.empty(N)
-    # terminal
-    for a in range(N):
+    sv = np.empty(N)
+    tmp = np.empty(n)
+    qu = np.empty(n)
+    ff = np.empty(n)
+    has_c = CC.shape[0] == N
+    # terminal: P_T = h p_T, s_T = h p_T y_T, c_T = y_T' s_T
+    tT = np.uint64(T)
+    Pcur = P[tT] if store_P else bufA
+    for a in range(NN):
         acc = 0.0
-        for b in range(N):
-            P[T, a, b] = h * p[T, a, b]
-            acc += p[T, a, b] * y[T, b]
-        s[T, a] = h * acc
+        for b in range(NN):
+            Pcur[a, b] = h * p[tT, a, b]
+            acc += p[tT, a, b] * y[tT, b]
+        s[tT, a] = h * acc
     ct = 0.0
-    for a in range(N):
-        ct += y[T, a] * s[T, a]
-    const[T] = ct
-    for t in range(T - 1, -1, -1):
+    for a in range(NN):
+        ct += y[tT, a] * s[tT, a]
+    const[tT] = ct
+    for ti in range(T - 1, -1, -1):
+        t = np.uint64(ti)
+        t1 = t + u1
+        Ps = Pcur
+        if store_P:
+            Pd = P[t]
+        elif (T - 1 - ti) % 2 == 0:
+            Pd = bufB
+        else:
+            Pd = bufA
+        G = w2[t] if write_gains else Kscratch
         sg = gate[t]
-        a00, a02, a10, a12 = 1.0, h, sg * h, sg * h * h / 2   # A3 = [[1,0,h],[σh,1,σh²/2],[0,0,1]]
-        b0, b1, b2 = h * h / 2, sg * h ** 3 / 6, h
-        for a in range(N):
-            for b in range(N):
-                Pt[a, b] = gamma * P[t + 1, a, b]
-            st[a] = gamma * s[t + 1, a]
+        a02, a10, a12 = h, sg * h, sg * h * h / 2   # A3 = [[1,0,h],[σh,1,σh²/2],[0,0,1]]
+        b0, b1, b2 = h * h / 2, sg * h ** 3 / 6, h  # B3
         # d = D k, D3 = [[h,0,h²/2],[σh²/2,h,σh³/6],[0,0,h]]
-        for i in range(n):
-            k0, k1, k2 = k[t, i], k[t, n + i], k[t, 2 * n + i]
+        has_d = False
+        for i in range(nn):
+            k0, k1, k2 = k[t, i], k[t, nn + i], k[t, n2 + i]
             d[i] = h * k0 + h * h / 2 * k2
-            d[n + i] = sg * h * h / 2 * k0 + h * k1 + sg * h ** 3 / 6 * k2
-            d[2 * n + i] = h * k2
-        # PA = Pt A  (column blocks): col0 = P0 + σh P1 ; col1 = P1 ; col2 = h P0 + σh²/2 P1 + P2
-        for r in range(N):
-            for i in range(n):
-                p0, p1, p2 = Pt[r, i], Pt[r, n + i], Pt[r, 2 * n + i]
-                PA[r, i] = a00 * p0 + a10 * p1
-                PA[r, n + i] = p1
-                PA[r, 2 * n + i] = a02 * p0 + a12 * p1 + p2
-        # A'PA (row blocks of PA)
-        for i in range(n):
-            for c in range(N):
-                r0, r1, r2 = PA[i, c], PA[n + i, c], PA[2 * n + i, c]
-                AtPA[i, c] = a00 * r0 + a10 * r1
-                AtPA[n + i, c] = r1
-                AtPA[2 * n + i, c] = a02 * r0 + a12 * r1 + r2
-        # Qux = B'PA, Quu = h q + B'P B
-        for i in range(n):
-            for c in range(N):
-                Qux[i, c] = b0 * PA[i, c] + b1 * PA[n + i, c] + b2 * PA[2 * n + i, c]
-        for i in range(n):
-            for j in range(n):
-                # B'PB = Σ_ab B_a B_b P_ab (block entries)
+            d[nn + i] = sg * h * h / 2 * k0 + h * k1 + sg * h ** 3 / 6 * k2
+            d[n2 + i] = h * k2
+            if k0 != 0.0 or k1 != 0.0 or k2 != 0.0:
+                has_d = True
+        for a in range(NN):
+            st[a] = gamma * s[t1, a]
+        # P̃ d and Tr(P̃ CC) (CC = c c' symmetric)
+        dPd = 0.0
+        if has_d:
+            for a in range(NN):
                 acc = 0.0
-                acc += b0 * (b0 * Pt[i, j] + b1 * Pt[i, n + j] + b2 * Pt[i, 2 * n + j])
-                acc += b1 * (b0 * Pt[n + i, j] + b1 * Pt[n + i, n + j] + b2 * Pt[n + i, 2 * n + j])
-                acc += b2 * (b0 * Pt[2 * n + i, j] + b1 * Pt[2 * n + i, n + j] + b2 * Pt[2 * n + i, 2 * n + j])
-                Quu[i, j] = h * q[t, i, j] + acc
-        for i in range(n):
+                for b in range(NN):
+                    acc += Ps[a, b] * d[b]
+                Ptd[a] = gamma * acc
+                dPd += d[a] * Ptd[a]
+        else:
+            for a in range(NN):
+                Ptd[a] = 0.0
+        trc = 0.0
+        if has_c:
+            for a in range(NN):
+                acc = 0.0
+                for b in range(NN):
+                    acc += Ps[a, b] * CC[a, b]
+                trc += acc
+            trc *= gamma
+        if small:
+            # small n: one pass over the local index (r, c) of the blocks P̃_ab[r, c] gives
+            # M = A'(P̃A) (blocks IJ, I ≤ J) in Pd, Qux and B'P̃B; R_aJ = (P̃A)_aJ below
+            for r in range(nn):
+                for c in range(nn):
+                    p00 = gamma * Ps[r, c]
+                    p01 = gamma * Ps[r, nn + c]
+                    p02 = gamma * Ps[r, n2 + c]
+                    p10 = gamma * Ps[nn + r, c]
+                    p11 = gamma * Ps[nn + r, nn + c]
+                    p12 = gamma * Ps[nn + r, n2 + c]
+                    p20 = gamma * Ps[n2 + r, c]
+                    p21 = gamma * Ps[n2 + r, nn + c]
+                    p22 = gamma * Ps[n2 + r, n2 + c]
+                    r00 = p00 + a10 * p01
+                    r02 = a02 * p00 + a12 * p01 + p02
+                    r10 = p10 + a10 * p11
+                    r12 = a02 * p10 + a12 * p11 + p12
+                    r20 = p20 + a10 * p21
+                    r22 = a02 * p20 + a12 * p21 + p22
+                    Pd[r, c] = r00 + a10 * r10
+                    Pd[r, nn + c] = p01 + a10 * p11
+                    Pd[r, n2 + c] = r02 + a10 * r12
+                    Pd[nn + r, nn + c] = p11
+                    Pd[nn + r, n2 + c] = r12
+                    Pd[n2 + r, n2 + c] = a02 * r02 + a12 * r12 + r22
+                    Qux[r, c] = b0 * r00 + b1 * r10 + b2 * r20
+                    Qux[r, nn + c] = b0 * p01 + b1 * p11 + b2 * p21
+                    Qux[r, n2 + c] = b0 * r02 + b1 * r12 + b2 * r22
+                    Quu[r, c] = h * q[t, r, c] + (b0 * (b0 * p00 + b1 * p01 + b2 * p02)
+                                                  + b1 * (b0 * p10 + b1 * p11 + b2 * p12)
+                                                  + b2 * (b0 * p20 + b1 * p21 + b2 * p22))
+        else:
+            # PA = P̃ A by rows: column blocks [P̃_0 + σh P̃_1, P̃_1, h P̃_0 + σh²/2 P̃_1 + P̃_2].
+            # (Every inner loop stores to one array only, so that LLVM vectorises it.)
+            # (rows of block 2 enter the upper triangle of A'(PA) through column block 2 only)
+            for a in range(NN):
+                if a < n2:
+                    for c in range(nn):
+                        PA[a, c] = gamma * (Ps[a, c] + a10 * Ps[a, nn + c])
+                    for c in range(nn):
+                        PA[a, nn + c] = gamma * Ps[a, nn + c]
+                for c in range(nn):
+                    PA[a, n2 + c] = gamma * (a02 * Ps[a, c] + a12 * Ps[a, nn + c] + Ps[a, n2 + c])
+            # row r of B'P̃ → Qux[r] = (B'P̃)[r] A, Quu[r] = h q[r] + (B'P̃)[r] B
+            for r in range(nn):
+                for b in range(NN):
+                    brow[b] = gamma * (b0 * Ps[r, b] + b1 * Ps[nn + r, b] + b2 * Ps[n2 + r, b])
+                for c in range(nn):
+                    Qux[r, c] = brow[c] + a10 * brow[nn + c]
+                for c in range(nn):
+                    Qux[r, nn + c] = brow[nn + c]
+                for c in range(nn):
+                    Qux[r, n2 + c] = a02 * brow[c] + a12 * brow[nn + c] + brow[n2 + c]
+                for c in range(nn):
+                    Quu[r, c] = h * q[t, r, c] + (b0 * brow[c] + b1 * brow[nn + c] + b2 * brow[n2 + c])
+        for i in range(nn):
             for j in range(i):
                 m = 0.5 * (Quu[i, j] + Quu[j, i])
                 Quu[i, j] = m
                 Quu[j, i] = m
-        Quu_out[t] = Quu
-        # Ptd = Pt d ; qu = B's̃ + h q ω − B'Pt d
-        for a in range(N):
+        if store_P:
+            for i in range(nn):
+                for j in range(nn):
+                    Quu_out[t, i, j] = Quu[i, j]
+        # qu = B'(s̃ − P̃d) + h q ω ; the ω'qω term of the constant
+        c0 = gamma * const[t1]
+        for i in range(nn):
             acc = 0.0
-            for b in range(N):
-                acc += Pt[a, b] * d[b]
-            Ptd[a] = acc
-        for i in range(n):
-            acc = h * 0.0
-            for j in range(n):
-                acc += h * q[t, i, j] * omega[t, j]
-            bs = b0 * (st[i] - Ptd[i]) + b1 * (st[n + i] - Ptd[n + i]) + b2 * (st[2 * n + i] - Ptd[2 * n + i])
-            qu[i] = acc + bs
-        # [K | kff] = Quu⁻¹ [Qux | qu]  (LAPACK: BLAS-3 for the large-n case); Quu is PD when
-        # q is (validated) and P̃ is PSD — checked through the pivots below.
-        for i in range(n):
-            for c in range(N):
-                Rhs[i, c] = Qux[i, c]
-            Rhs[i, N] = qu[i]
-        Sol = np.linalg.solve(Quu, Rhs)
-        for i in range(n):
-            for c in range(N):
-                K[t, i, c] = Sol[i, c]
-            w1[t, i] = Sol[i, N]
-            v[i] = Sol[i, N]
-        # Qux' K = Qux' Quu⁻¹ Qux : the O(N² n) product, BLAS dgemm
-        np.dot(Qux.T, K[t], WtW)
-        qk = 0.0
-        for i in range(n):
-            qk += qu[i] * v[i]
-        if not (qk >= 0.0):
-            return t  # qu' Quu⁻¹ qu < 0 (or NaN): Quu not positive definite
-        # P_k = h p + A'PA − W'W (symmetric), py = p y
-        for a in range(N):
-            acc = 0.0
-            for b in range(N):
-                acc += p[t, a, b] * y[t, b]
-            py[a] = acc
-        for a in range(N):
-            for b in range(a, N):
-                val = h * p[t, a, b] + 0.5 * (AtPA[a, b] + AtPA[b, a]) - WtW[a, b]
-                P[t, a, b] = val
-                P[t, b, a] = val
-        # s_k = h p y + A's̃ − A'Pt d − W'v ; A'z blocks: [z0 + σh z1, z1, h z0 + σh²/2 z1 + z2]
-        for i in range(n):
-            z0, z1, z2 = st[i] - Ptd[i], st[n + i] - Ptd[n + i], st[2 * n + i] - Ptd[2 * n + i]
-            s[t, i] = a00 * z0 + a10 * z1
-            s[t, n + i] = z1
-            s[t, 2 * n + i] = a02 * z0 + a12 * z1 + z2
-        for a in range(N):
-            acc = 0.0
-            for m in range(n):
-                acc += Qux[m, a] * v[m]
-            s[t, a] += h * py[a] - acc
-        # constant
-        c0 = gamma * const[t + 1]
-        for a in range(N):
-            c0 += h * y[t, a] * py[a] + d[a] * Ptd[a] - 2.0 * st[a] * d[a]
-        for i in range(n):
-            acc = 0.0
-            for j in range(n):
+            for j in range(nn):
                 acc += q[t, i, j] * omega[t, j]
             c0 += h * omega[t, i] * acc
-        if CC.shape[0] == N:
+            qu[i] = (h * acc + b0 * (st[i] - Ptd[i]) + b1 * (st[nn + i] - Ptd[nn + i])
+                     + b2 * (st[n2 + i] - Ptd[n2 + i]))
+        # Cholesky Quu = L L'
+        for j in range(nn):
+            acc = Quu[j, j]
+            for m in range(j):
+                acc -= L[j, m] * L[j, m]
+            if not acc > 0.0:
+                return ti
+            ljj = np.sqrt(acc)
+            L[j, j] = ljj
+            for i in range(j + u1, nn):
+                acc = Quu[i, j]
+                for m in range(j):
+                    acc -= L[i, m] * L[j, m]
+                L[i, j] = acc / ljj
+        # Li = L⁻¹ (lower; its upper triangle stays 0), Qi = −Quu⁻¹ = −Li' Li
+        for i in range(nn):
+            for j in range(i):
+                tmp[j] = 0.0
+            for m in range(i):
+                lim = L[i, m]
+                for j in range(i):          # Li[m, j] = 0 for j > m
+                    tmp[j] += lim * Li[m, j]
+            lii = L[i, i]
+            for j in range(i):
+                Li[i, j] = -tmp[j] / lii
+            Li[i, i] = 1.0 / lii
+        np.dot(Li.T, Li, Qi)
+        for i in range(nn):
+            for j in range(nn):
+                Qi[i, j] = -Qi[i, j]
+        # kff = Quu⁻¹ qu ; −K = Qi Qux (into w2) ; WtW = −Qux' K (upper triangle used)
+        qk = 0.0
+        for i in range(nn):
             acc = 0.0
-            for a in range(N):
-                for b in range(N):
-                    acc += Pt[a, b] * CC[b, a]
-            c0 += h * acc
+            for j in range(nn):
+                acc -= Qi[i, j] * qu[j]
+            ff[i] = acc
+            w1[t, i] = acc
+            qk += qu[i] * acc
+        np.dot(Qi, Qux, G)
+        if small:
+            np.dot(Qux.T, G, WtW)
+        else:
+            # only the upper blocks of −Qux'K: block row 0 (n × N) and blocks 11, 12, 22 (2n × 2n)
+            for i in range(nn):
+                for c in range(nn):
+                    Qx0[i, c] = Qux[i, c]
+                for c in range(n2):
+                    Qx12[i, c] = Qux[i, nn + c]
+                for c in range(n2):
+                    G12[i, c] = G[i, nn + c]
+            np.dot(Qx0.T, G, W0)
+            np.dot(Qx12.T, G12, W12)
+        # P_k = h p + A'(PA) − Qux'K on the upper triangle, then mirrored. p is symmetric PSD, so
+        # a zero diagonal means p_k = 0 (|p_ab|² ≤ p_aa p_bb): such steps (flight) never read p.
+        pnz = False
+        for a in range(NN):
+            if p[t, a, a] != 0.0:
+                pnz = True
+        if small:                 # M is in Pd already
+            for a in range(NN):
+                if pnz:
+                    for b in range(a, NN):
+                        Pd[a, b] += h * p[t, a, b] + WtW[a, b]
+                else:
+                    for b in range(a, NN):
+                        Pd[a, b] += WtW[a, b]
+        else:
+            for r in range(nn):
+                a = r
+                if pnz:
+                    for b in range(a, NN):
+                        Pd[a, b] = PA[r, b] + a10 * PA[nn + r, b] + h * p[t, a, b] + W0[r, b]
+                else:
+                    for b in range(a, NN):
+                        Pd[a, b] = PA[r, b] + a10 * PA[nn + r, b] + W0[r, b]
+            for r in range(nn):
+                a = nn + r
+                if pnz:
+                    for b in range(a, NN):
+                        Pd[a, b] = PA[nn + r, b] + h * p[t, a, b] + W12[r, b - nn]
+                else:
+                    for b in range(a, NN):
+                        Pd[a, b] = PA[nn + r, b] + W12[r, b - nn]
+            for r in range(nn):
+                a = n2 + r
+                if pnz:
+                    for b in range(a, NN):
+                        Pd[a, b] = (a02 * PA[r, b] + a12 * PA[nn + r, b] + PA[n2 + r, b] + h * p[t, a, b]
+                                    + W12[nn + r, b - nn])
+                else:
+                    for b in range(a, NN):
+                        Pd[a, b] = a02 * PA[r, b] + a12 * PA[nn + r, b] + PA[n2 + r, b] + W12[nn + r, b - nn]
+        for a in range(NN):
+            for b in range(a + u1, NN):
+                Pd[b, a] = Pd[a, b]
+        # p y from the upper triangle (rows of p are still in cache)
+        for a in range(NN):
+            py[a] = 0.0
+        if pnz:
+            for a in range(NN):
+                ya = y[t, a]
+                acc = p[t, a, a] * ya
+                for b in range(a + u1, NN):
+                    acc += p[t, a, b] * y[t, b]
+                for b in range(a + u1, NN):
+                    py[b] += p[t, a, b] * ya
+                py[a] += acc
+        # s_k = h p y + A'(s̃ − P̃d) − Qux' kff ; A'z blocks: [z0 + σh z1, z1, h z0 + σh²/2 z1 + z2]
+        for a in range(NN):
+            sv[a] = 0.0
+        for m in range(nn):
+            fm = ff[m]
+            for a in range(NN):
+                sv[a] += fm * Qux[m, a]
+        for i in range(nn):
+            z0, z1, z2 = st[i] - Ptd[i], st[nn + i] - Ptd[nn + i], st[n2 + i] - Ptd[n2 + i]
+            s[t, i] = z0 + a10 * z1
+            s[t, nn + i] = z1
+            s[t, n2 + i] = a02 * z0 + a12 * z1 + z2
+        for a in range(NN):
+            s[t, a] += h * py[a] - sv[a]
+            c0 += h * y[t, a] * py[a] - 2.0 * st[a] * d[a]
+        c0 += dPd + h * trc
         const[t] = c0 - qk
-        if not np.isfinite(c0):
-            return t
+        if not np.isfinite(const[t]):
+            return ti
+        Pcur = Pd
+    for a in range(NN):
+        for b in range(NN):
+            P0[a, b] = Pcur[a, b]
     return -1
 
 
@@ -778,68 +996,147 @@ def _sweep_separable_gains(h, gamma, p, q, gate, P, K, Quu_out):  # pragma: no c
     return -1
 
 
-@_njit
+@_njit_kernel
 def _sweep_separable_feedforward(h, gamma, p, q, y, omega, k, gate, c, P, K, Quu, s, const, kff):  # pragma: no cover
-    """Feed-forward pass (s, constant, kff) given the gains. Per-joint order, J ∈ {1, n}."""
+    """Feed-forward pass (s, constant, kff) given the gains. Per-joint inputs, J ∈ {1, n};
+    ``s`` (T+1, 3n) is written in stacked order ``s[t, a n + j]``.
+
+    With shared weights (J = 1) the per-step scalars (P̃, K, Quu, q, p) are loaded once, the
+    noise term is ``h Tr(P̃ Σ_j c_j c_j')`` and steps with ``p = 0`` and ``k = 0`` (flight) take
+    a short loop over the joints (the general formulas with ``p y = 0``, ``d = 0``).
+    """
     T, n = omega.shape
     J = q.shape[1]
+    shared = J == 1
+    nn = np.uint64(n)
+    n2 = np.uint64(2 * n)
+    # Σ_j c_j c_j' for the shared noise term
+    cc00 = cc01 = cc02 = cc11 = cc12 = cc22 = 0.0
+    for j in range(nn):
+        cj0, cj1, cj2 = c[j, 0], c[j, 1], c[j, 2]
+        cc00 += cj0 * cj0
+        cc01 += cj0 * cj1
+        cc02 += cj0 * cj2
+        cc11 += cj1 * cj1
+        cc12 += cj1 * cj2
+        cc22 += cj2 * cj2
     ct = 0.0
-    for j in range(n):
-        jj = j if J > 1 else 0
+    tT = np.uint64(T)
+    for j in range(nn):
+        jj = j if J > 1 else np.uint64(0)
         for a in range(3):
             acc = 0.0
             for b in range(3):
-                acc += p[T, jj, a, b] * y[T, j, b]
-            s[T, j, a] = h * acc
-            ct += y[T, j, a] * h * acc
-    const[T] = ct
-    for t in range(T - 1, -1, -1):
+                acc += p[tT, jj, a, b] * y[tT, j, b]
+            s[tT, np.uint64(a) * nn + j] = h * acc
+            ct += y[tT, j, a] * h * acc
+    const[tT] = ct
+    u0 = np.uint64(0)
+    for ti in range(T - 1, -1, -1):
+        t = np.uint64(ti)
+        t1 = t + np.uint64(1)
         sg = gate[t]
         a02, a10, a12 = h, sg * h, sg * h * h / 2
         b0, b1, b2 = h * h / 2, sg * h ** 3 / 6, h
-        c0 = gamma * const[t + 1]
-        for j in range(n):
-            jj = j if J > 1 else 0
-            s0, s1, s2 = gamma * s[t + 1, j, 0], gamma * s[t + 1, j, 1], gamma * s[t + 1, j, 2]
-            kk0, kk1, kk2 = k[t, j, 0], k[t, j, 1], k[t, j, 2]
-            d0 = h * kk0 + h * h / 2 * kk2
-            d1 = sg * h * h / 2 * kk0 + h * kk1 + sg * h ** 3 / 6 * kk2
-            d2 = h * kk2
-            p00 = gamma * P[t + 1, jj, 0, 0]
-            p01 = gamma * P[t + 1, jj, 0, 1]
-            p02 = gamma * P[t + 1, jj, 0, 2]
-            p11 = gamma * P[t + 1, jj, 1, 1]
-            p12 = gamma * P[t + 1, jj, 1, 2]
-            p22 = gamma * P[t + 1, jj, 2, 2]
-            pd0 = p00 * d0 + p01 * d1 + p02 * d2
-            pd1 = p01 * d0 + p11 * d1 + p12 * d2
-            pd2 = p02 * d0 + p12 * d1 + p22 * d2
-            z0, z1, z2 = s0 - pd0, s1 - pd1, s2 - pd2
-            qj = q[t, jj]
-            qu = b0 * z0 + b1 * z1 + b2 * z2 + h * qj * omega[t, j]
-            quu = Quu[t, jj]
-            ff = qu / quu
-            kff[t, j] = ff
-            k0, k1, k2 = K[t, jj, 0], K[t, jj, 1], K[t, jj, 2]
-            py0 = p[t, jj, 0, 0] * y[t, j, 0] + p[t, jj, 0, 1] * y[t, j, 1] + p[t, jj, 0, 2] * y[t, j, 2]
-            py1 = p[t, jj, 1, 0] * y[t, j, 0] + p[t, jj, 1, 1] * y[t, j, 1] + p[t, jj, 1, 2] * y[t, j, 2]
-            py2 = p[t, jj, 2, 0] * y[t, j, 0] + p[t, jj, 2, 1] * y[t, j, 1] + p[t, jj, 2, 2] * y[t, j, 2]
-            # s_k = h p y + A'z − Qux' kff, Qux' = quu K'
-            s[t, j, 0] = h * py0 + z0 + a10 * z1 - quu * k0 * ff
-            s[t, j, 1] = h * py1 + z1 - quu * k1 * ff
-            s[t, j, 2] = h * py2 + a02 * z0 + a12 * z1 + z2 - quu * k2 * ff
-            c0 += (h * (y[t, j, 0] * py0 + y[t, j, 1] * py1 + y[t, j, 2] * py2)
-                   + h * qj * omega[t, j] * omega[t, j]
-                   + d0 * pd0 + d1 * pd1 + d2 * pd2 - 2.0 * (s0 * d0 + s1 * d1 + s2 * d2) - qu * ff)
-            cj0, cj1, cj2 = c[j, 0], c[j, 1], c[j, 2]
-            if cj0 != 0.0 or cj1 != 0.0 or cj2 != 0.0:
-                c0 += h * (cj0 * (p00 * cj0 + p01 * cj1 + p02 * cj2)
-                           + cj1 * (p01 * cj0 + p11 * cj1 + p12 * cj2)
-                           + cj2 * (p02 * cj0 + p12 * cj1 + p22 * cj2))
+        c0 = gamma * const[t1]
+        quiet = False
+        if shared:
+            quiet = True
+            for a in range(3):
+                for b in range(3):
+                    if p[t, u0, a, b] != 0.0:
+                        quiet = False
+            for j in range(nn):
+                if k[t, j, 0] != 0.0 or k[t, j, 1] != 0.0 or k[t, j, 2] != 0.0:
+                    quiet = False
+        if quiet:
+            p00 = gamma * P[t1, u0, 0, 0]
+            p01 = gamma * P[t1, u0, 0, 1]
+            p02 = gamma * P[t1, u0, 0, 2]
+            p11 = gamma * P[t1, u0, 1, 1]
+            p12 = gamma * P[t1, u0, 1, 2]
+            p22 = gamma * P[t1, u0, 2, 2]
+            qj = q[t, u0]
+            quu = Quu[t, u0]
+            k0, k1, k2 = K[t, u0, 0], K[t, u0, 1], K[t, u0, 2]
+            c0 += h * (cc00 * p00 + cc11 * p11 + cc22 * p22 + 2.0 * (cc01 * p01 + cc02 * p02 + cc12 * p12))
+            for j in range(nn):
+                z0, z1, z2 = gamma * s[t1, j], gamma * s[t1, nn + j], gamma * s[t1, n2 + j]
+                om = omega[t, j]
+                qu = b0 * z0 + b1 * z1 + b2 * z2 + h * qj * om
+                ff = qu / quu
+                kff[t, j] = ff
+                s[t, j] = z0 + a10 * z1 - quu * k0 * ff
+                s[t, nn + j] = z1 - quu * k1 * ff
+                s[t, n2 + j] = a02 * z0 + a12 * z1 + z2 - quu * k2 * ff
+                c0 += h * qj * om * om - qu * ff
+        else:
+            for j in range(nn):
+                jj = j if J > 1 else u0
+                s0, s1, s2 = gamma * s[t1, j], gamma * s[t1, nn + j], gamma * s[t1, n2 + j]
+                kk0, kk1, kk2 = k[t, j, 0], k[t, j, 1], k[t, j, 2]
+                d0 = h * kk0 + h * h / 2 * kk2
+                d1 = sg * h * h / 2 * kk0 + h * kk1 + sg * h ** 3 / 6 * kk2
+                d2 = h * kk2
+                p00 = gamma * P[t1, jj, 0, 0]
+                p01 = gamma * P[t1, jj, 0, 1]
+                p02 = gamma * P[t1, jj, 0, 2]
+                p11 = gamma * P[t1, jj, 1, 1]
+                p12 = gamma * P[t1, jj, 1, 2]
+                p22 = gamma * P[t1, jj, 2, 2]
+                pd0 = p00 * d0 + p01 * d1 + p02 * d2
+                pd1 = p01 * d0 + p11 * d1 + p12 * d2
+                pd2 = p02 * d0 + p12 * d1 + p22 * d2
+                z0, z1, z2 = s0 - pd0, s1 - pd1, s2 - pd2
+                qj = q[t, jj]
+                om = omega[t, j]
+                qu = b0 * z0 + b1 * z1 + b2 * z2 + h * qj * om
+                quu = Quu[t, jj]
+                ff = qu / quu
+                kff[t, j] = ff
+                k0, k1, k2 = K[t, jj, 0], K[t, jj, 1], K[t, jj, 2]
+                y0, y1, y2 = y[t, j, 0], y[t, j, 1], y[t, j, 2]
+                py0 = p[t, jj, 0, 0] * y0 + p[t, jj, 0, 1] * y1 + p[t, jj, 0, 2] * y2
+                py1 = p[t, jj, 1, 0] * y0 + p[t, jj, 1, 1] * y1 + p[t, jj, 1, 2] * y2
+                py2 = p[t, jj, 2, 0] * y0 + p[t, jj, 2, 1] * y1 + p[t, jj, 2, 2] * y2
+                # s_k = h p y + A'z − Qux' kff, Qux' = quu K'
+                s[t, j] = h * py0 + z0 + a10 * z1 - quu * k0 * ff
+                s[t, nn + j] = h * py1 + z1 - quu * k1 * ff
+                s[t, n2 + j] = h * py2 + a02 * z0 + a12 * z1 + z2 - quu * k2 * ff
+                c0 += (h * (y0 * py0 + y1 * py1 + y2 * py2)
+                       + h * qj * om * om
+                       + d0 * pd0 + d1 * pd1 + d2 * pd2 - 2.0 * (s0 * d0 + s1 * d1 + s2 * d2) - qu * ff)
+                if not shared:
+                    cj0, cj1, cj2 = c[j, 0], c[j, 1], c[j, 2]
+                    c0 += h * (cj0 * (p00 * cj0 + p01 * cj1 + p02 * cj2)
+                               + cj1 * (p01 * cj0 + p11 * cj1 + p12 * cj2)
+                               + cj2 * (p02 * cj0 + p12 * cj1 + p22 * cj2))
+            if shared:
+                p00 = gamma * P[t1, u0, 0, 0]
+                p01 = gamma * P[t1, u0, 0, 1]
+                p02 = gamma * P[t1, u0, 0, 2]
+                p11 = gamma * P[t1, u0, 1, 1]
+                p12 = gamma * P[t1, u0, 1, 2]
+                p22 = gamma * P[t1, u0, 2, 2]
+                c0 += h * (cc00 * p00 + cc11 * p11 + cc22 * p22 + 2.0 * (cc01 * p01 + cc02 * p02 + cc12 * p12))
         const[t] = c0
         if not np.isfinite(c0):
-            return t
+            return ti
     return -1
+
+
+@_njit_kernel
+def _sweep_separable(h, gamma, p, q, y, omega, k, gate, c, P, K, Quu, s, const, kff):  # pragma: no cover
+    """Gains then feed-forward in one call. Returns (−1, −1), or the failing step of either pass."""
+    bad = _sweep_separable_gains(h, gamma, p, q, gate, P, K, Quu)
+    if bad >= 0:
+        return bad, -1
+    for j in range(P.shape[1]):
+        for a in range(3):
+            for b in range(3):
+                if not np.isfinite(P[0, j, a, b]):
+                    return 0, -1
+    return -1, _sweep_separable_feedforward(h, gamma, p, q, y, omega, k, gate, c, P, K, Quu, s, const, kff)
 
 
 def _stacked(arr_joint: np.ndarray, n: int) -> np.ndarray:
@@ -854,44 +1151,70 @@ def _solve_separable(pr: SeparableAACProblem) -> AACSolution:
     P = np.empty((T + 1, J, 3, 3))
     K = np.empty((T, J, 3))
     Quu = np.empty((T, J))
-    bad = _sweep_separable_gains(h, gamma, pr.p, pr.q, pr.gate, P, K, Quu)
-    if bad >= 0 or not np.all(np.isfinite(P[0])):
+    s = np.empty((T + 1, 3 * n))
+    kff = np.empty((T, n))
+    const = np.empty(T + 1)
+    bad, bad_ff = _sweep_separable(h, gamma, pr.p, pr.q, pr.y, pr.omega, pr.k, pr.gate, pr.c,
+                                   P, K, Quu, s, const, kff)
+    if bad >= 0:
         raise FloatingPointError(f"the Riccati sweep diverged at step {bad}")
-    sol = AACSolution(h, n, np.empty((T, n)), np.empty(0), np.empty(T + 1), pr.gate,
-                      _stacked(pr.k, n), K_joint=K, P_joint=P, Quu=Quu)
-    return _feedforward_separable(pr, sol)
+    if bad_ff >= 0:
+        raise FloatingPointError(f"the feed-forward pass diverged at step {bad_ff}")
+    return AACSolution(h, n, kff, s, const, pr.gate, None, K_joint=K, P_joint=P, _Quu=Quu,
+                       _k_joint=pr.k)
 
 
 def _feedforward_separable(pr: SeparableAACProblem, sol: AACSolution) -> AACSolution:
     T, n, h = pr.steps, pr.n, pr.dt
     gamma = discount_factor(h, pr.discount)
-    s = np.empty((T + 1, n, 3))
+    s = np.empty((T + 1, 3 * n))
     kff = np.empty((T, n))
     const = np.empty(T + 1)
     bad = _sweep_separable_feedforward(h, gamma, pr.p, pr.q, pr.y, pr.omega, pr.k, pr.gate, pr.c,
-                                       sol.P_joint, sol.K_joint, sol.Quu, s, const, kff)
+                                       sol.P_joint, sol.K_joint, sol._Quu, s, const, kff)
     if bad >= 0:
         raise FloatingPointError(f"the feed-forward pass diverged at step {bad}")
-    return AACSolution(h, n, kff, _stacked(s, n), const, pr.gate, _stacked(pr.k, n),
-                       K_joint=sol.K_joint, P_joint=sol.P_joint, Quu=sol.Quu)
+    return AACSolution(h, n, kff, s, const, pr.gate, None, K_joint=sol.K_joint, P_joint=sol.P_joint,
+                       _Quu=sol._Quu, _k_joint=pr.k)
+
+
+def _coupled_source(pr: AACProblem) -> tuple:
+    """The arguments of :func:`_sweep_coupled` that define the solution (kept for the lazy P)."""
+    CC = pr.c @ pr.c.T if pr.c is not None else np.zeros((0, 0))
+    return (pr.dt, discount_factor(pr.dt, pr.discount), pr.p, pr.q, pr.y, pr.omega, pr.k, pr.gate,
+            CC, pr.n < _FUSED_MAX_JOINTS)
+
+
+def _coupled_value_hessians(src: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Re-run the coupled sweep storing every P_k and Quu_k (same arithmetic as the first run)."""
+    h, gamma, p, q, y, omega, k, gate, CC, small = src
+    T, n = q.shape[0], q.shape[1]
+    N = 3 * n
+    P = np.empty((T + 1, N, N))
+    Quu = np.empty((T, n, n))
+    bad = _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, np.empty((T + 1, N)),
+                         np.empty(T + 1), np.empty((T, n)), np.empty((1, n, N)), Quu,
+                         np.empty((N, N)), True, False, small)
+    if bad >= 0:  # pragma: no cover - the first run succeeded on the same data
+        raise FloatingPointError(f"the Riccati sweep failed at step {bad} while filling P")
+    return P, Quu
 
 
 def _solve_coupled(pr: AACProblem) -> AACSolution:
-    T, n, h = pr.steps, pr.n, pr.dt
+    T, n = pr.steps, pr.n
     N = 3 * n
-    gamma = discount_factor(h, pr.discount)
-    P = np.empty((T + 1, N, N))
+    src = _coupled_source(pr)
+    h, gamma, p, q, y, omega, k, gate, CC, small = src
     s = np.empty((T + 1, N))
     const = np.empty(T + 1)
     w1 = np.empty((T, n))
-    K = np.empty((T, n, N))
-    Quu = np.empty((T, n, n))
-    CC = pr.c @ pr.c.T if pr.c is not None else np.zeros((0, 0))
-    bad = _sweep_coupled(h, gamma, pr.p, pr.q, pr.y, pr.omega, pr.k, pr.gate, CC, P, s, const, w1, K, Quu)
+    w2 = np.empty((T, n, N))
+    P0 = np.empty((N, N))
+    bad = _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, np.empty((0, N, N)), s, const, w1, w2,
+                         np.empty((0, n, n)), P0, False, True, small)
     if bad >= 0:
         raise FloatingPointError(f"the Riccati sweep failed at step {bad} (Quu not positive definite or NaN)")
-    np.negative(K, out=K)
-    return AACSolution(h, n, w1, s, const, pr.gate, pr.k, _w2=K, _P=P, Quu=Quu)
+    return AACSolution(h, n, w1, s, const, pr.gate, pr.k, _w2=w2, _P0=P0, _P_source=src)
 
 
 Problem = Union[AACProblem, SeparableAACProblem]
@@ -946,7 +1269,7 @@ def retarget(solution: AACSolution, problem: Problem) -> AACSolution:
         if CC is not None:
             c0 += h * np.sum(Pt * CC)
         const[t], w1[t] = c0, kff
-    return AACSolution(h, n, w1, s, const, pr.gate, pr.k, _w2=w2, _P=P, Quu=solution.Quu)
+    return AACSolution(h, n, w1, s, const, pr.gate, pr.k, _w2=w2, _P=P, _Quu=solution.Quu)
 
 
 # --------------------------------------------------------------------------------------------
