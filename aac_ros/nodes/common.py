@@ -1,0 +1,440 @@
+"""Shared ROS helpers for the aac_ros nodes: QoS profiles, diagnostics, parameters, ``main``.
+
+Everything here is rclpy glue; the math lives in :mod:`aac_ros.core`.
+
+* QoS profiles for the topics of the stack (DESIGN §3).
+* :class:`Diagnostics` — one ``diagnostic_msgs/DiagnosticArray`` publisher per node.
+* :func:`declare` — declare a parameter with a description, check its type and value, and turn
+  a bad value (e.g. from a ``--params-file``) into a :class:`~aac_ros.errors.UserError`.
+* :func:`run_node` — the ``main`` of every node: init, spin (see :func:`make_executor`),
+  clean shutdown on Ctrl-C / SIGTERM, one-line errors and an exit code instead of tracebacks.
+"""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import sys
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
+from rcl_interfaces.msg import ParameterDescriptor
+
+from aac_ros.errors import UserError
+
+# --------------------------------------------------------------------------------------------
+# QoS profiles
+# --------------------------------------------------------------------------------------------
+
+#: /joint_states and /effort_controller/commands: reliable (lockstep must not lose a tick),
+#: keep-last 10, volatile.
+STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+#: Publishers of /joint_states and /effort_controller/commands: a deep writer history, so that
+#: DDS can still re-send to a slow reader (recorder, monitors) what it missed under load; the
+#: control path itself has at most one message in flight in lockstep.
+STATE_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                           reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.VOLATILE)
+#: /aac/policy: one message per plan; transient-local so a late controller gets the active plan.
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: /aac/goal: reliable, volatile (a stale goal must not be replayed to a restarted planner).
+GOAL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+#: /diagnostics: as ros2 diagnostics (reliable, volatile), a little deeper for bursts of acks.
+DIAG_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+#: /clock: rclpy's TimeSource subscribes best-effort depth 1; a reliable writer matches it.
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+
+OK, WARN, ERROR, STALE = (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR,
+                          DiagnosticStatus.STALE)
+
+
+def steady_clock() -> Clock:
+    """A monotonic clock for watchdogs and wall-rate timers.
+
+    Liveness (\"no joint state for 0.5 s\") and the real-time 1 kHz loop are about wall time by
+    nature: with ``use_sim_time`` a stalled simulator also stops the ROS clock, so a ROS-time
+    watchdog would never fire. Everything that is *about the robot* uses ``node.get_clock()``.
+    """
+    return Clock(clock_type=ClockType.STEADY_TIME)
+
+
+def stamp_to_ns(stamp: Any) -> int:
+    """``builtin_interfaces/Time`` → integer nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def stamp_key(stamp: Any) -> int:
+    """Tick key the lockstep handshake uses: the stamp in microseconds modulo 2³².
+
+    The controller copies it into ``Float64MultiArray.layout.data_offset`` of the command it
+    computes for that state (ros2_control's forward controller ignores the layout), so the
+    simulator can tell the command *for* state t from a late one for an earlier state.
+    """
+    return ((int(stamp.sec) * 1_000_000 + int(stamp.nanosec) // 1000) & 0xFFFFFFFF)
+
+
+def set_stamp_ns(stamp: Any, t_ns: int) -> None:
+    """Write integer nanoseconds into a ``builtin_interfaces/Time`` in place."""
+    stamp.sec, stamp.nanosec = divmod(int(t_ns), 1_000_000_000)
+
+
+def load_model(path: str = ""):
+    """:class:`~aac_ros.core.model.ArmModel` from a URDF path ('' = the package's human arm).
+
+    Raises
+    ------
+    UserError
+        One line naming the file when it cannot be loaded.
+    """
+    from aac_ros.core.model import ArmModel
+    from aac_ros.paths import config_path
+
+    path = path or str(config_path("human_arm.urdf"))
+    try:
+        return ArmModel.from_urdf(path)
+    except UserError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - pinocchio raises assorted errors on bad files
+        raise UserError(f"cannot load URDF {path!r}: {' '.join(str(exc).split())[:300]}") from None
+
+
+class JointStateView:
+    """Reads ``sensor_msgs/JointState`` into preallocated arrays in a fixed joint order.
+
+    The name → index map is rebuilt only when the message's name list changes; :meth:`read`
+    allocates no arrays. ``q``/``v`` (rad, rad/s) are in ``joint_names`` order.
+    """
+
+    def __init__(self, joint_names: Sequence[str]) -> None:
+        self.joint_names = list(joint_names)
+        n = len(self.joint_names)
+        self.q = np.zeros(n)
+        self.v = np.zeros(n)
+        self.stamp_ns = -1
+        self.bad = 0  # messages that lacked joints or had wrong lengths
+        self._names: list[str] | None = None
+        self._index = np.zeros(n, dtype=np.intp)
+
+    def read(self, msg: Any) -> bool:
+        """Copy positions/velocities of ``msg``; False (and ``bad`` += 1) if it is unusable."""
+        names = msg.name
+        if names != self._names:
+            try:
+                self._index[:] = [list(names).index(j) for j in self.joint_names]
+            except ValueError:
+                self.bad += 1
+                return False
+            self._names = list(names)
+        m = len(names)
+        if len(msg.position) != m or len(msg.velocity) != m:
+            self.bad += 1
+            return False
+        np.take(np.frombuffer(msg.position, dtype=np.float64), self._index, out=self.q)
+        np.take(np.frombuffer(msg.velocity, dtype=np.float64), self._index, out=self.v)
+        self.stamp_ns = stamp_to_ns(msg.header.stamp)
+        return True
+
+
+# --------------------------------------------------------------------------------------------
+# Diagnostics
+# --------------------------------------------------------------------------------------------
+
+class Diagnostics:
+    """Publishes ``DiagnosticArray`` messages on ``/diagnostics`` for one node.
+
+    Parameters
+    ----------
+    node
+        The publishing node (its clock stamps the array).
+    name
+        ``DiagnosticStatus.name`` prefix, e.g. ``"aac_ros/controller"``.
+    topic
+        Topic name (default ``/diagnostics``).
+    """
+
+    def __init__(self, node: Node, name: str, topic: str = "/diagnostics") -> None:
+        self._node = node
+        self.name = name
+        self._pub = node.create_publisher(DiagnosticArray, topic, DIAG_QOS)
+
+    @property
+    def publisher(self):  # noqa: D401 - simple accessor
+        """The underlying rclpy publisher."""
+        return self._pub
+
+    @staticmethod
+    def status(name: str, level: int | bytes, message: str,
+               values: Mapping[str, Any] | None = None, hardware_id: str = "") -> DiagnosticStatus:
+        """Build one ``DiagnosticStatus`` (values are stringified)."""
+        st = DiagnosticStatus()
+        st.level = level if isinstance(level, bytes) else bytes([int(level)])
+        st.name = name
+        st.message = message
+        st.hardware_id = hardware_id
+        st.values = [KeyValue(key=str(k), value=_fmt(v)) for k, v in (values or {}).items()]
+        return st
+
+    def publish(self, level: int | bytes, message: str, values: Mapping[str, Any] | None = None,
+                suffix: str = "") -> None:
+        """Publish one status named ``name[/suffix]``."""
+        name = f"{self.name}/{suffix}" if suffix else self.name
+        self.publish_many([self.status(name, level, message, values)])
+
+    def publish_many(self, statuses: Sequence[DiagnosticStatus]) -> None:
+        """Publish several statuses in one array, stamped with the node's clock."""
+        arr = DiagnosticArray()
+        arr.header.stamp = self._node.get_clock().now().to_msg()
+        arr.status = list(statuses)
+        self._pub.publish(arr)
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return ",".join(_fmt(v) for v in value)
+    return str(value)
+
+
+def status_values(status: DiagnosticStatus) -> dict[str, str]:
+    """``DiagnosticStatus.values`` as a dict."""
+    return {kv.key: kv.value for kv in status.values}
+
+
+# --------------------------------------------------------------------------------------------
+# Parameters
+# --------------------------------------------------------------------------------------------
+
+_TYPE_NAMES = {bool: "a bool", int: "an integer", float: "a number", str: "a string",
+               list: "a list"}
+
+
+def _type_ok(value: Any, kind: type, item: type | None) -> tuple[bool, Any]:
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return False, value
+        return True, float(value)
+    if kind is int:
+        return (isinstance(value, int) and not isinstance(value, bool)), value
+    if kind is bool:
+        return isinstance(value, bool), value
+    if kind is str:
+        return isinstance(value, str), value
+    if kind is list:
+        if not isinstance(value, (list, tuple)) and not hasattr(value, "tolist"):
+            return False, value
+        seq = list(value.tolist() if hasattr(value, "tolist") else value)
+        if item is float:
+            if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in seq):
+                return False, value
+            return True, [float(v) for v in seq]
+        if item is str:
+            return all(isinstance(v, str) for v in seq), seq
+        return True, seq
+    return True, value
+
+
+def declare(node: Node, name: str, default: Any, description: str, *,
+            kind: type | None = None, item: type | None = None,
+            check: Callable[[Any], str | None] | None = None,
+            read_only: bool = False) -> Any:
+    """Declare a parameter with a description, then check its type and value.
+
+    Parameters
+    ----------
+    node
+        The node declaring the parameter.
+    name, default, description
+        As for ``Node.declare_parameter``; the description goes into the ParameterDescriptor.
+        An empty list default needs ``kind=list`` and ``item``.
+    kind, item
+        Expected Python type (``float`` accepts integers, e.g. ``p_angle: 200000``) and, for
+        lists, the element type. Inferred from ``default`` when omitted.
+    check
+        Returns an error text (\"must be > 0\") or ``None`` when the value is fine.
+
+    Returns
+    -------
+    The validated value (floats coerced).
+
+    Raises
+    ------
+    UserError
+        One line naming the node, the parameter, the bad value and what was expected.
+    """
+    if kind is None:
+        kind = type(default) if not isinstance(default, tuple) else list
+    if kind is list and item is None and default:
+        item = type(default[0])
+    descriptor = ParameterDescriptor(description=description, read_only=read_only,
+                                     dynamic_typing=True)
+    if kind is list and not default:
+        ptype = {float: Parameter.Type.DOUBLE_ARRAY, str: Parameter.Type.STRING_ARRAY,
+                 int: Parameter.Type.INTEGER_ARRAY}[item or str]
+        descriptor.dynamic_typing = False
+        try:
+            value = node.declare_parameter(name, ptype, descriptor).value
+        except ParameterException as exc:
+            raise UserError(f"{node.get_name()}: parameter {name!r}: {exc}") from None
+        value = [] if value is None else value
+    else:
+        try:
+            value = node.declare_parameter(name, list(default) if isinstance(default, tuple)
+                                           else default, descriptor).value
+        except ParameterException as exc:
+            raise UserError(f"{node.get_name()}: parameter {name!r}: {exc}") from None
+    ok, coerced = _type_ok(value, kind, item)
+    if not ok:
+        what = _TYPE_NAMES.get(kind, kind.__name__)
+        if kind is list and item is not None:
+            what = f"a list of {_TYPE_NAMES.get(item, item.__name__)[2:].lstrip('n ')}s"
+        raise UserError(f"{node.get_name()}: parameter {name!r} must be {what}, got {value!r}")
+    if kind is float and not math.isfinite(coerced):
+        raise UserError(f"{node.get_name()}: parameter {name!r} must be finite, got {value!r}")
+    if check is not None:
+        problem = check(coerced)
+        if problem:
+            raise UserError(f"{node.get_name()}: parameter {name!r} {problem}, got {value!r}")
+    return coerced
+
+
+def positive(v: Any) -> str | None:
+    """Check: strictly positive."""
+    return None if v > 0 else "must be > 0"
+
+
+def non_negative(v: Any) -> str | None:
+    """Check: >= 0."""
+    return None if v >= 0 else "must be >= 0"
+
+
+def one_of(*choices: str) -> Callable[[Any], str | None]:
+    """Check: one of the given strings."""
+    return lambda v: None if v in choices else f"must be one of {', '.join(choices)}"
+
+
+def topic_name(v: Any) -> str | None:
+    """Check: a non-empty topic name."""
+    return None if isinstance(v, str) and v.strip() else "must be a non-empty topic name"
+
+
+# --------------------------------------------------------------------------------------------
+# main wrapper
+# --------------------------------------------------------------------------------------------
+
+def make_executor(prefer_events: bool = False):
+    """The executor a node spins in.
+
+    ``rclpy.experimental.EventsExecutor`` (rclpy 7.1) is much lighter than the default
+    executor (lockstep roughly 1.5-2x faster here, the real-time loop ~860 Hz instead of ~370 Hz
+    on the loaded test machine), but in this environment its ``spin()`` stalls with timers (a
+    1 ms timer fired once, then the process ignored SIGTERM); driven by ``spin_once`` (as
+    :func:`run_node` does) it works. Nodes that set ``PREFER_EVENTS_EXECUTOR = True`` get it;
+    ``AAC_ROS_EXECUTOR=single`` / ``=events`` overrides for every node.
+    """
+    choice = os.environ.get("AAC_ROS_EXECUTOR", "events" if prefer_events else "single")
+    if choice == "events":
+        try:
+            from rclpy.experimental import EventsExecutor
+
+            return EventsExecutor()
+        except Exception:  # noqa: BLE001 - older rclpy: fall back
+            pass
+    return SingleThreadedExecutor()
+
+
+def run_node(node_cls: Callable[[], Node], args: Sequence[str] | None = None,
+             prog: str | None = None) -> int:
+    """Run one node until Ctrl-C / SIGTERM / ``rclpy.shutdown``; the ``main`` of every node.
+
+    Returns the exit code: 0 on a clean stop, 2 for a :class:`UserError` (bad parameter,
+    bad file; printed as one line), 1 for a ROS initialisation failure.
+    """
+    prog = prog or getattr(node_cls, "NODE_NAME", None) or "aac_ros"
+    from aac_ros.paths import ensure_ament_prefix
+
+    ensure_ament_prefix()
+    # rclpy's signal handler shuts the context down and then calls the previous Python handler;
+    # Python's default SIGINT handler would raise KeyboardInterrupt inside whatever callback is
+    # running (logged as FATAL by the EventsExecutor). A no-op handler keeps the stop clean.
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _ignore_signal)
+    try:
+        rclpy.init(args=list(args) if args is not None else None)
+    except Exception as exc:  # noqa: BLE001 - e.g. a params file rcl cannot parse
+        print(f"{prog}: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+    node = None
+    code = 0
+    executor = None
+    try:
+        node = node_cls()
+        executor = make_executor(getattr(node, "PREFER_EVENTS_EXECUTOR", False))
+        executor.add_node(node)
+        if isinstance(executor, SingleThreadedExecutor):
+            executor.spin()
+        else:
+            while rclpy.ok():
+                executor.spin_once(timeout_sec=0.1)
+    except UserError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        code = 2
+    except ParameterException as exc:  # e.g. use_sim_time of a wrong type, read by rclpy itself
+        print(f"{prog}: error: {_one_line(exc)}", file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 0
+    except Exception as exc:  # noqa: BLE001
+        if rclpy.ok():
+            raise
+        # Shutting down (SIGINT/SIGTERM): rclpy 7.1 can fail to take a message that arrived
+        # while the context was torn down ("Unable to convert call argument"); not an error.
+        code = 0
+        del exc
+    finally:
+        if node is not None:
+            close = getattr(node, "close", None)
+            if callable(close):
+                try:
+                    close()
+                except Exception:  # noqa: BLE001 - shutting down anyway
+                    pass
+        if executor is not None:
+            try:
+                executor.shutdown()
+            except Exception:  # noqa: BLE001
+                pass
+        if node is not None:
+            try:
+                node.destroy_node()
+            except Exception:  # noqa: BLE001
+                pass
+        rclpy.try_shutdown()
+    return code
+
+
+def _ignore_signal(signum, frame) -> None:  # noqa: ARG001 - rclpy has already shut down
+    """Signal handler chained after rclpy's: nothing left to do."""
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text[:400] or type(exc).__name__

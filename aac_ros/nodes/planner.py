@@ -1,0 +1,214 @@
+"""``planner`` — turns goals into AAC policies.
+
+Subscribes ``/aac/goal`` (``trajectory_msgs/JointTrajectory``: each point = target angles ξ_i
+and ``time_from_start`` t_i; ``header.stamp`` = start time, zero = now; ``header.frame_id`` =
+goal id, echoed in the acknowledgement) and ``/joint_states``.
+
+For each goal:
+
+1. validate it (:func:`aac_ros.core.goal.validate_goal`: joint names, lengths, NaN/inf, joint
+   limits, increasing positive times, horizon ≤ ``max_horizon``, start not further in the past
+   than ``start_tolerance``); times are rounded to the step ``dt``;
+2. solve the paper's reach problem backwards in time
+   (:func:`aac_ros.core.riccati.reach_problem` + :func:`~aac_ros.core.riccati.solve`): minimise
+   ``E Σ_k γ^k h [(x_k − y_k)' p_k (x_k − y_k) + u_k' q u_k]`` with
+   ``x = [θ, θ̄, θ̇]``, ``p = diag(p_angle, p_integral, p_velocity)`` inside the task windows
+   ``[t_i, t_i + task_window]`` and 0 in flight, ``q`` on accelerations, ``γ = exp(−h/λ)``;
+3. publish the policy ``u_k = w1_k + w2_k x`` on ``/aac/policy`` (Float64MultiArray,
+   :meth:`aac_ros.core.policy.Policy.to_array`, transient-local) starting at the goal's start
+   time — a new goal pre-empts the running plan, planned from the current state
+   ``x_0 = [θ, 0, θ̇]`` (latest joint state) — and the expected (mean) trajectory from ``x_0``
+   on ``/aac/plan`` (JointTrajectory, every ``plan_decimation`` steps);
+4. acknowledge on ``/diagnostics``: status ``aac_ros/planner/goal`` with keys ``goal_id``,
+   ``result`` (accepted | rejected) and, if rejected, ``reason`` (code) — level OK and message
+   ``accepted``, or level ERROR and message = the reason text (also logged).
+"""
+from __future__ import annotations
+
+import array
+import time
+
+import numpy as np
+from builtin_interfaces.msg import Duration
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from aac_ros.core.goal import GoalRejected, validate_goal
+from aac_ros.errors import UserError
+from aac_ros.nodes.common import (ERROR, GOAL_QOS, LATCHED_QOS, OK, STATE_QOS, Diagnostics,
+                                  JointStateView, declare, load_model, non_negative, positive,
+                                  run_node, set_stamp_ns, stamp_to_ns, steady_clock, topic_name)
+
+ACK_NAME = "aac_ros/planner/goal"
+
+
+class Planner(Node):
+    """The AAC planner node (see the module docstring)."""
+
+    NODE_NAME = "planner"
+    PREFER_EVENTS_EXECUTOR = True  # see aac_ros.nodes.common.make_executor
+
+    def __init__(self) -> None:
+        super().__init__(self.NODE_NAME)
+        urdf = declare(self, "urdf_path", "", "URDF of the arm ('' = config/human_arm.urdf)")
+        self.dt = declare(self, "dt", 1e-3, "plan step, s (= the control tick)", check=positive)
+        self.window = declare(self, "task_window", 0.3, "task window after each target time, s",
+                              check=non_negative)
+        p_angle = declare(self, "p_angle", 2.0e5, "task weight on angles in the window",
+                          check=non_negative)
+        p_integral = declare(self, "p_integral", 500.0, "task weight on the integral state",
+                             check=non_negative)
+        p_velocity = declare(self, "p_velocity", 500.0, "task weight on velocities",
+                             check=non_negative)
+        q = declare(self, "q", 1.0, "weight on accelerations (> 0)", check=positive)
+        self.noise_c = declare(self, "noise_c", 0.0, "additive acceleration noise c assumed by "
+                               "the planner (value only; gains are certainty-equivalent)",
+                               check=non_negative)
+        discount = declare(self, "discount", 0.0, "discount time constant lambda, s "
+                           "(0 = no discount)", check=non_negative)
+        self.max_horizon = declare(self, "max_horizon", 10.0, "longest accepted plan "
+                                   "(last time + task window), s", check=positive)
+        self.start_tolerance = declare(self, "start_tolerance", 0.1, "accepted start in the "
+                                       "past, s", check=non_negative)
+        self.decimation = declare(self, "plan_decimation", 10, "publish every k-th step of the "
+                                  "expected trajectory on the plan topic", check=positive)
+        goal_topic = declare(self, "goal_topic", "/aac/goal", "subscribed goals",
+                             check=topic_name)
+        state_topic = declare(self, "joint_states_topic", "/joint_states", "subscribed state",
+                              check=topic_name)
+        policy_topic = declare(self, "policy_topic", "/aac/policy", "published policy",
+                               check=topic_name)
+        plan_topic = declare(self, "plan_topic", "/aac/plan", "published expected trajectory",
+                             check=topic_name)
+        diag_rate = declare(self, "diagnostics_rate", 1.0, "diagnostics rate, Hz", check=positive)
+
+        from aac_ros.core.riccati import ReachWeights, warm_up
+
+        self.weights = ReachWeights(p_angle=p_angle, p_integral=p_integral,
+                                    p_velocity=p_velocity, q=q)
+        try:
+            self.weights.validate()
+        except ValueError as exc:
+            raise UserError(f"{self.NODE_NAME}: {exc}") from None
+        self.discount = discount if discount > 0 else None
+        self.model = load_model(urdf)
+        n = self.n = self.model.n
+        self._state = JointStateView(self.model.joint_names)
+        self.plan_id = 0
+        self.accepted = 0
+        self.rejected = 0
+        self.last_solve_ms = float("nan")
+        self.last_result = ""
+
+        warm = warm_up()
+        self.get_logger().info(f"numba warm-up {warm:.2f} s")
+        self.diag = Diagnostics(self, "aac_ros/planner")
+        self._policy_pub = self.create_publisher(Float64MultiArray, policy_topic, LATCHED_QOS)
+        self._plan_pub = self.create_publisher(JointTrajectory, plan_topic, LATCHED_QOS)
+        self.create_subscription(JointState, state_topic, self._on_state, STATE_QOS)
+        self.create_subscription(JointTrajectory, goal_topic, self._on_goal, GOAL_QOS)
+        self.create_timer(1.0 / diag_rate, self._publish_diagnostics, clock=steady_clock())
+        self.get_logger().info(f"ready: {n} joints, task window {self.window:g} s, p_angle "
+                               f"{p_angle:g}, q {q:g}, max horizon {self.max_horizon:g} s")
+
+    # ---- callbacks --------------------------------------------------------------------------
+    def _on_state(self, msg: JointState) -> None:
+        self._state.read(msg)
+
+    def _on_goal(self, msg: JointTrajectory) -> None:
+        self.plan_id += 1
+        goal_id = msg.header.frame_id or f"goal-{self.plan_id}"
+        now_ns = self.get_clock().now().nanoseconds
+        try:
+            if self._state.stamp_ns < 0:
+                raise GoalRejected("no_state", "no joint state received yet: cannot plan")
+            start_ns = stamp_to_ns(msg.header.stamp)
+            goal = validate_goal(
+                msg.joint_names, [list(p.positions) for p in msg.points],
+                [p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec for p in msg.points],
+                model_joint_names=self.model.joint_names, lower=self.model.position_lower,
+                upper=self.model.position_upper, now=now_ns * 1e-9,
+                start_time=start_ns * 1e-9 if start_ns else None,
+                max_horizon=self.max_horizon, start_tolerance=self.start_tolerance,
+                window=self.window, goal_id=goal_id, step=self.dt)
+            start_ns = start_ns or now_ns
+        except GoalRejected as exc:
+            self._reject(goal_id, exc.reason, str(exc))
+            return
+        try:
+            self._plan(goal, start_ns)
+        except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
+            self._reject(goal_id, "solver", f"planning failed: {exc}")
+
+    def _plan(self, goal, start_ns: int) -> None:
+        from aac_ros.core.policy import Policy
+        from aac_ros.core.riccati import reach_problem, reach_schedule, solve
+
+        t0 = time.perf_counter()
+        x0 = np.concatenate([self._state.q, np.zeros(self.n), self._state.v])
+        problem = reach_problem(goal.targets, goal.times, dt=self.dt, window=self.window,
+                                weights=self.weights, noise_c=self.noise_c,
+                                discount=self.discount)
+        solution = solve(problem)
+        xi = reach_schedule(goal.targets, goal.times, self.window, self.dt).xi
+        policy = Policy.from_solution(solution, xi, goal.final_target, self.plan_id, start_ns)
+        data = policy.to_array()
+        msg = Float64MultiArray()
+        msg.layout.data_offset = int(data.size - policy.steps * policy.n * (3 * policy.n + 3))
+        msg.layout.dim = [MultiArrayDimension(label=lab, size=size, stride=stride)
+                          for lab, size, stride in Policy.layout_dims(policy.n, policy.steps)]
+        buf = array.array("d")
+        buf.frombytes(data.tobytes())
+        msg.data = buf
+        self._policy_pub.publish(msg)
+        self.last_solve_ms = (time.perf_counter() - t0) * 1e3
+        self.accepted += 1
+        self.last_result = f"{goal.goal_id}: accepted"
+        self.diag.publish_many([Diagnostics.status(ACK_NAME, OK, "accepted", {
+            "goal_id": goal.goal_id, "result": "accepted", "plan_id": self.plan_id,
+            "start_time": f"{start_ns // 1_000_000_000}.{start_ns % 1_000_000_000:09d}",
+            "start_time_ns": str(start_ns), "steps": policy.steps,
+            "solve_ms": self.last_solve_ms})])
+        self.get_logger().info(f"goal {goal.goal_id!r} accepted: plan {self.plan_id}, "
+                               f"{policy.steps} steps, solved in {self.last_solve_ms:.1f} ms")
+        self._plan_pub.publish(self._plan_message(solution, x0, goal.goal_id, start_ns))
+
+    def _plan_message(self, solution, x0: np.ndarray, goal_id: str, start_ns: int
+                      ) -> JointTrajectory:
+        n = self.n
+        X = solution.expected_trajectory(x0)
+        traj = JointTrajectory()
+        set_stamp_ns(traj.header.stamp, start_ns)
+        traj.header.frame_id = goal_id
+        traj.joint_names = list(self.model.joint_names)
+        for k in range(0, X.shape[0], self.decimation):
+            pt = JointTrajectoryPoint()
+            pt.positions = X[k, :n].tolist()
+            pt.velocities = X[k, 2 * n:].tolist()
+            sec, nsec = divmod(int(round(k * self.dt * 1e9)), 1_000_000_000)
+            pt.time_from_start = Duration(sec=sec, nanosec=nsec)
+            traj.points.append(pt)
+        return traj
+
+    def _reject(self, goal_id: str, reason: str, text: str) -> None:
+        self.rejected += 1
+        self.last_result = f"{goal_id}: rejected: {text}"
+        self.get_logger().error(f"goal {goal_id!r} rejected: {text}")
+        self.diag.publish_many([Diagnostics.status(ACK_NAME, ERROR, text, {
+            "goal_id": goal_id, "result": "rejected", "reason": reason})])
+
+    def _publish_diagnostics(self) -> None:
+        self.diag.publish(OK, "ready" if self._state.stamp_ns >= 0 else "waiting for joint states", {
+            "accepted": self.accepted, "rejected": self.rejected, "plan_id": self.plan_id,
+            "last_solve_ms": self.last_solve_ms, "last_result": self.last_result})
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the ``planner`` node."""
+    return run_node(Planner, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,337 @@
+"""``send_goal`` — send a goal to the planner and wait for its acknowledgement.
+
+Examples::
+
+    aac-ros run send_goal --joints elbow_flexion --positions 0.8 --time 0.8
+    aac-ros run send_goal --joints shoulder_flexion,elbow_flexion --positions 0.5,1.0 --time 0.7 \\
+        --positions 0.3,1.3 --time 1.5          # two target pairs
+    aac-ros run send_goal --target T3 --time 0.7  # a Flash-Hogan hand target (IK)
+    aac-ros run send_goal config/demo_goals.yaml  # a goal file (goals sent one after the other)
+
+Joints a goal does not name keep their current angle (read from ``/joint_states``). The goal's
+``header.frame_id`` carries its id; the planner's acknowledgement (``/diagnostics`` status
+``aac_ros/planner/goal`` with that ``goal_id``) is printed. Exit code: 0 accepted, 1 rejected,
+2 bad arguments, bad file or timeout.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from typing import Sequence
+
+import rclpy
+from builtin_interfaces.msg import Duration
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from aac_ros.core.goal import GoalSpec, parse_goal_file, parse_goals
+from aac_ros.errors import UserError
+from aac_ros.nodes.common import DIAG_QOS, GOAL_QOS, STATE_QOS, set_stamp_ns, stamp_to_ns
+
+ACK_NAME = "aac_ros/planner/goal"
+
+
+@dataclass
+class Ack:
+    """The planner's answer to one goal."""
+
+    goal_id: str
+    accepted: bool
+    message: str
+    values: dict[str, str]
+
+    @property
+    def start_time(self) -> float:
+        """Plan start (s of ROS time) for an accepted goal, else nan."""
+        if "start_time_ns" in self.values:
+            return int(self.values["start_time_ns"]) * 1e-9
+        return float(self.values.get("start_time", "nan"))
+
+    @property
+    def start_ns(self) -> int:
+        """Plan start (ns of ROS time) for an accepted goal, else -1."""
+        if "start_time_ns" in self.values:
+            return int(self.values["start_time_ns"])
+        t = self.start_time
+        return int(round(t * 1e9)) if t == t else -1
+
+
+class GoalClient:
+    """Goal sending on an existing node: publisher, acknowledgement and joint-state listener.
+
+    Parameters
+    ----------
+    node
+        The node to attach to (spun by :meth:`spin_for` / :meth:`wait_until`).
+    goal_topic, policy_topic, state_topic, diagnostics_topic
+        Topic names.
+    on_state
+        Called with every joint state message (after :attr:`posture` is updated).
+    state_depth
+        History depth of the joint-state subscription (deep, so that a monitor loses none).
+    """
+
+    def __init__(self, node: Node, goal_topic: str = "/aac/goal",
+                 policy_topic: str = "/aac/policy",
+                 state_topic: str = "/joint_states", diagnostics_topic: str = "/diagnostics",
+                 on_state=None, state_depth: int = 2000) -> None:
+        self.node = node
+        self._executor = SingleThreadedExecutor(context=node.context)
+        self._executor.add_node(node)
+        self._pub = node.create_publisher(JointTrajectory, goal_topic, GOAL_QOS)
+        self._policy_topic = policy_topic
+        self._acks: dict[str, Ack] = {}
+        self.latest_status: dict[str, dict[str, str]] = {}  # diagnostics: name -> values
+        self.posture: dict[str, float] = {}
+        self.state_ns = -1
+        self._on_state_extra = on_state
+        node.create_subscription(DiagnosticArray, diagnostics_topic, self._on_diag, DIAG_QOS)
+        # A deep queue: a monitor (the demo, tests) must see every state, not the latest ten.
+        qos = QoSProfile(depth=state_depth, reliability=STATE_QOS.reliability,
+                         durability=STATE_QOS.durability)
+        node.create_subscription(JointState, state_topic, self._on_state, qos)
+
+    def _on_diag(self, msg: DiagnosticArray) -> None:
+        for st in msg.status:
+            values = {kv.key: kv.value for kv in st.values}
+            self.latest_status[st.name] = values
+            if st.name != ACK_NAME:
+                continue
+            gid = values.get("goal_id", "")
+            self._acks[gid] = Ack(gid, values.get("result") == "accepted", st.message, values)
+
+    def _on_state(self, msg: JointState) -> None:
+        self.posture = dict(zip(msg.name, msg.position))
+        self.state_ns = stamp_to_ns(msg.header.stamp)
+        if self._on_state_extra is not None:
+            self._on_state_extra(msg)
+
+    def spin_for(self, seconds: float) -> None:
+        """Process callbacks for ``seconds`` (wall)."""
+        self.wait_until(lambda: False, seconds)
+
+    def wait_until(self, predicate, timeout: float) -> bool:
+        """Spin until ``predicate()`` is true or ``timeout`` (wall, s) passes."""
+        end = time.monotonic() + timeout
+        while not predicate():
+            left = end - time.monotonic()
+            if left <= 0 or not rclpy.ok(context=self.node.context):
+                return predicate()
+            self._executor.spin_once(timeout_sec=min(0.05, left))
+        return True
+
+    def planner_ready(self) -> bool:
+        """A planner is up: someone subscribes to goals *and* publishes policies (the recorder
+        also subscribes to goals; the planner creates its publishers after the numba warm-up)."""
+        return (self._pub.get_subscription_count() > 0
+                and self.node.count_publishers(self._policy_topic) > 0)
+
+    def wait_for_planner(self, timeout: float) -> bool:
+        """Wait until :meth:`planner_ready`."""
+        return self.wait_until(self.planner_ready, timeout)
+
+    def wait_for_state(self, timeout: float) -> bool:
+        """Wait for a joint state (fills :attr:`posture`)."""
+        return self.wait_until(lambda: self.state_ns >= 0, timeout)
+
+    def send(self, goal_id: str, joint_names: Sequence[str], positions: Sequence[Sequence[float]],
+             times: Sequence[float], start_ns: int = 0, timeout: float = 10.0) -> Ack | None:
+        """Publish one goal and wait for its acknowledgement (None on timeout)."""
+        msg = JointTrajectory()
+        set_stamp_ns(msg.header.stamp, start_ns)
+        msg.header.frame_id = goal_id
+        msg.joint_names = list(joint_names)
+        for row, t in zip(positions, times):
+            pt = JointTrajectoryPoint()
+            pt.positions = [float(v) for v in row]
+            if math.isfinite(t):
+                sec, nsec = divmod(int(round(t * 1e9)), 1_000_000_000)
+            else:
+                sec, nsec = 0, 0
+            pt.time_from_start = Duration(sec=sec, nanosec=nsec)
+            msg.points.append(pt)
+        self._acks.pop(goal_id, None)
+        self._pub.publish(msg)
+        self.wait_until(lambda: goal_id in self._acks, timeout)
+        return self._acks.get(goal_id)
+
+
+def target_resolver(model, targets_file: str | None = None):
+    """Resolver ``name -> joint angles`` for the Flash–Hogan hand targets (IK from the table's
+    start posture). Targets are read from ``config/flash_hogan.yaml`` (``flash_hogan.targets``:
+    ``[x, y]`` in the plane ``z = table_height``, m, shoulder frame) unless ``targets_file``.
+    """
+    import numpy as np
+    import yaml
+
+    from aac_ros.paths import config_path
+
+    path = targets_file or str(config_path("flash_hogan.yaml"))
+    try:
+        with open(path) as f:
+            data = yaml.safe_load(f)
+    except (OSError, yaml.YAMLError) as exc:
+        raise UserError(f"{path}: cannot read the target table ({' '.join(str(exc).split())})") \
+            from None
+    section = data.get("flash_hogan", data) if isinstance(data, dict) else {}
+    table = section.get("targets") if isinstance(section, dict) else None
+    if not isinstance(table, dict):
+        raise UserError(f"{path}: no 'targets' table")
+    z = float(section.get("table_height", 0.0))
+    posture = np.asarray(section.get("start_posture", np.zeros(model.n)), float)
+
+    def resolve(name: str):
+        if name not in table:
+            raise UserError(f"unknown target {name!r} (known: {', '.join(map(str, table))})")
+        xy = [float(v) for v in table[name]]
+        xyz = np.array(xy + [z] if len(xy) == 2 else xy)
+        try:
+            return model.inverse_kinematics(xyz, posture)
+        except ValueError as exc:
+            raise UserError(f"target {name!r}: inverse kinematics failed: {exc}") from None
+
+    return resolve
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="send_goal", description=__doc__.split("\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("file", nargs="?", help="goal YAML file (layout in docs/nodes.md)")
+    p.add_argument("--joints", help="comma-separated joint names (default: all, URDF order)")
+    p.add_argument("--positions", action="append", default=[],
+                   help="comma-separated angles (rad) of one target point; repeat per point")
+    p.add_argument("--deg", action="store_true", help="--positions are in degrees")
+    p.add_argument("--target", action="append", default=[],
+                   help="named Flash-Hogan hand target (T1..T6); repeat per point")
+    p.add_argument("--time", action="append", type=float, default=[],
+                   help="time_from_start (s) of each point, one per --positions/--target")
+    p.add_argument("--id", dest="goal_id", help="goal id (default: a unique one)")
+    p.add_argument("--start-delay", type=float, default=0.0,
+                   help="start this long after the latest joint state's stamp (s); 0 = now")
+    p.add_argument("--timeout", type=float, default=15.0,
+                   help="seconds to wait for the planner / the acknowledgement")
+    p.add_argument("--window", type=float, default=0.3,
+                   help="task window (s) to wait after a move before sending the next goal")
+    p.add_argument("--targets-file", help="target table (default config/flash_hogan.yaml)")
+    p.add_argument("--urdf", default="", help="URDF for --target IK (default the human arm)")
+    return p
+
+
+def _specs_from_args(ns: argparse.Namespace, parser: argparse.ArgumentParser) -> list[GoalSpec]:
+    if ns.file:
+        if ns.positions or ns.target:
+            parser.error("give either a goal file or --positions/--target, not both")
+        return parse_goal_file(ns.file)
+    if not ns.positions and not ns.target:
+        parser.error("nothing to send: give a goal file, --positions or --target")
+    if ns.positions and ns.target:
+        parser.error("use either --positions or --target")
+    count = len(ns.positions) or len(ns.target)
+    if len(ns.time) != count:
+        parser.error(f"{count} point(s) but {len(ns.time)} --time value(s)")
+    points = []
+    for i in range(count):
+        if ns.positions:
+            try:
+                vals = [float(v) for v in ns.positions[i].split(",") if v.strip()]
+            except ValueError:
+                parser.error(f"--positions {ns.positions[i]!r}: expected comma-separated numbers")
+            points.append({"time": ns.time[i], ("positions_deg" if ns.deg else "positions"): vals})
+        else:
+            points.append({"time": ns.time[i], "target": ns.target[i]})
+    goal = {"id": ns.goal_id or f"send_goal-{os.getpid()}-{int(time.time() * 1e3) % 100000}",
+            "points": points, "start_delay": ns.start_delay}
+    if ns.joints:
+        goal["joints"] = [j.strip() for j in ns.joints.split(",") if j.strip()]
+    return parse_goals([goal], "command line")
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Entry point; ``args`` is a full argv (program name first), may contain ``--ros-args``."""
+    from rclpy.utilities import remove_ros_args
+
+    from aac_ros.paths import ensure_ament_prefix
+
+    argv = list(sys.argv if args is None else args)
+    parser = _parser()
+    try:
+        ns = parser.parse_args(remove_ros_args(argv)[1:])
+    except SystemExit as exc:  # argparse: usage error (2) or --help (0)
+        return int(exc.code or 0)
+    try:
+        specs = _specs_from_args(ns, parser)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    except UserError as exc:
+        print(f"send_goal: error: {exc}", file=sys.stderr)
+        return 2
+    ensure_ament_prefix()
+    rclpy.init(args=argv)
+    node = rclpy.create_node("send_goal")
+    try:
+        return _run(node, specs, ns)
+    except UserError as exc:
+        print(f"send_goal: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def _run(node: Node, specs: list[GoalSpec], ns: argparse.Namespace) -> int:
+    model = None
+    resolve = None
+    names = [p["target"] for s in specs for p in s.points if "target" in p]
+    if names:  # check the target names before waiting for anything
+        from aac_ros.nodes.common import load_model
+
+        model = load_model(ns.urdf)
+        resolve = target_resolver(model, ns.targets_file)
+        for name in dict.fromkeys(names):
+            resolve(name)
+    client = GoalClient(node, state_depth=1)  # only the latest posture and stamp are needed
+    if not client.wait_for_planner(ns.timeout):
+        print(f"send_goal: error: no planner on /aac/goal after {ns.timeout:g} s", file=sys.stderr)
+        return 2
+    # The current posture fills the joints a goal does not name, gives the joint order and
+    # the robot time for delayed starts.
+    if not client.wait_for_state(ns.timeout):
+        print(f"send_goal: error: no /joint_states after {ns.timeout:g} s", file=sys.stderr)
+        return 2
+    joint_names = list(model.joint_names) if model is not None else list(client.posture)
+    code = 0
+    for spec in specs:
+        names, rows, times = spec.complete(joint_names, client.posture, resolve)
+        start_ns = 0
+        if spec.start_delay > 0:
+            start_ns = client.state_ns + int(round(spec.start_delay * 1e9))
+        ack = client.send(spec.goal_id, names, rows, times, start_ns, ns.timeout)
+        if ack is None:
+            print(f"send_goal: error: no acknowledgement for goal {spec.goal_id!r} after "
+                  f"{ns.timeout:g} s", file=sys.stderr)
+            return 2
+        if ack.accepted:
+            print(f"goal {spec.goal_id}: accepted (plan {ack.values.get('plan_id', '?')}, "
+                  f"start {ack.start_time:.3f} s, solved in {ack.values.get('solve_ms', '?')} ms)")
+        else:
+            print(f"goal {spec.goal_id}: rejected: {ack.message}")
+            code = 1
+            continue
+        if spec is not specs[-1]:  # let the move finish (robot time) before the next goal
+            end_ns = ack.start_ns + int(round((times[-1] + ns.window + spec.settle) * 1e9))
+            client.wait_until(lambda: client.state_ns >= end_ns, 60.0)
+    return code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,304 @@
+"""``sim_arm`` — the simulated arm: URDF rigid-body dynamics behind ros2_control-like topics.
+
+Publishes ``/joint_states`` (position, velocity, effort = the torque applied during the step
+that led to this state, ``header.stamp`` = simulation time) and subscribes to
+``/effort_controller/commands`` (``std_msgs/Float64MultiArray``, one torque per joint in the
+``joints`` order, N·m). The dynamics ``M(θ)θ̈ + C(θ,θ̇)θ̇ + g(θ) = τ (+ noise)`` are integrated
+by :class:`aac_ros.core.simulate.Simulator` with a zero-order hold on τ over each step ``dt``.
+
+Modes (parameter ``mode``):
+
+``lockstep`` (default)
+    Sim time is the simulator's own: at time t the node publishes ``/clock`` = t and the state
+    at t, then waits for the command *for that state* (the controller copies
+    :func:`~aac_ros.nodes.common.stamp_key` of the state's stamp into the command's
+    ``layout.data_offset``; commands for another state are counted as ``stale_commands`` and
+    ignored). On the matching command it steps once and publishes t + dt. Nothing depends on
+    wall time, so a run is deterministic for a ``seed``. If no matching command arrives within
+    ``lockstep_timeout`` (wall, steady clock) the same state is re-published (counted as
+    ``republished``) — this is also how the loop starts once the controller has connected.
+``realtime``
+    A 1 kHz steady-clock timer (this node then uses neither sim time nor ``/clock``; stamps
+    are the node's ROS clock). Each tick applies the latest command (zero-order hold), steps
+    and publishes. A tick whose command is not the answer to the previous state is counted as
+    late (an older answer arrived) or missing (none). Until the first command, and when no
+    command at all (on time or late) has arrived for ``command_timeout``, the **safe action**
+    is applied — gravity compensation plus joint
+    damping, ``τ = g(θ) − d·M(θ)·θ̇`` (a damping *rate* d in 1/s, so that the decay is the same
+    on heavy and light joints and the explicit integrator stays stable; clipped to the effort limits) — and reported on
+    ``/diagnostics`` (level WARN, ``safe_action: true``) until commands come back.
+"""
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from aac_ros.errors import UserError
+from aac_ros.nodes.common import (ERROR, OK, STATE_PUB_QOS, STATE_QOS, WARN,
+                                  Diagnostics, declare, load_model, non_negative, one_of, positive,
+                                  run_node, set_stamp_ns, stamp_key, steady_clock, topic_name)
+
+
+class SimArm(Node):
+    """The simulated arm node (see the module docstring)."""
+
+    NODE_NAME = "sim_arm"
+    PREFER_EVENTS_EXECUTOR = True  # see aac_ros.nodes.common.make_executor
+
+    def __init__(self) -> None:
+        super().__init__(self.NODE_NAME)
+        self.mode = declare(self, "mode", "lockstep", "lockstep: wait for the command of each "
+                            "state (sim time, /clock); realtime: 1 kHz steady-clock loop",
+                            check=one_of("lockstep", "realtime"), read_only=True)
+        urdf = declare(self, "urdf_path", "", "URDF of the arm ('' = config/human_arm.urdf)")
+        self.dt = declare(self, "dt", 1e-3, "integration step and publish period, s",
+                          check=positive, read_only=True)
+        integrator = declare(self, "integrator", "rk4", "rk4 or gl4 (implicit Gauss-Legendre)",
+                             check=one_of("rk4", "gl4"))
+        substeps = declare(self, "substeps", 1, "integrator substeps per dt", check=positive)
+        noise_c = declare(self, "noise_c", 0.0, "additive acceleration noise c (rad/s^2 per "
+                          "sqrt(Hz)): the velocity gets c*sqrt(dt)*N(0, I) per step",
+                          check=non_negative)
+        seed = declare(self, "seed", 0, "noise seed (deterministic runs)")
+        q0 = declare(self, "initial_positions", [], "initial joint angles, rad, `joints` order "
+                     "([] = all zero, clipped into the limits)", kind=list, item=float)
+        friction = declare(self, "friction", 0.0, "viscous joint friction, N m s/rad",
+                           check=non_negative)
+        limit_stop = declare(self, "joint_limit_stop", True, "stiff spring-damper stop at the "
+                             "URDF position limits")
+        self.lockstep_timeout = declare(self, "lockstep_timeout", 0.2, "lockstep: re-publish "
+                                        "the state when its command has not arrived after this "
+                                        "long (wall), s", check=positive)
+        max_rate = declare(self, "lockstep_max_rate", 0.0, "lockstep: at most this many ticks "
+                           "per wall second (0 = as fast as the loop goes); pacing only, the "
+                           "dynamics are unchanged", check=non_negative)
+        self._pace_ns = int(round(1e9 / max_rate)) if max_rate > 0 else 0
+        self._next_ns = 0
+        self.command_timeout = declare(self, "command_timeout", 0.05, "realtime: apply the safe "
+                                       "action after this long without a fresh command, s",
+                                       check=positive)
+        self.safe_damping = declare(self, "safe_damping", 10.0, "realtime safe action: "
+                                    "damping rate d in tau = g(q) - d*M(q)*v, 1/s",
+                                    check=non_negative)
+        state_topic = declare(self, "joint_states_topic", "/joint_states", "published state",
+                              check=topic_name)
+        cmd_topic = declare(self, "command_topic", "/effort_controller/commands",
+                            "subscribed torques (Float64MultiArray)", check=topic_name)
+        diag_rate = declare(self, "diagnostics_rate", 1.0, "diagnostics rate, Hz", check=positive)
+
+        self.model = load_model(urdf)
+        n = self.n = self.model.n
+        if q0 and len(q0) != n:
+            raise UserError(f"{self.NODE_NAME}: parameter 'initial_positions' has {len(q0)} "
+                            f"values for {n} joints ({', '.join(self.model.joint_names)})")
+        q_init = np.clip(np.asarray(q0 if q0 else np.zeros(n), float),
+                         self.model.position_lower, self.model.position_upper)
+        from aac_ros.core.simulate import Simulator
+
+        self.sim = Simulator(self.model, dt=self.dt, integrator=integrator, substeps=substeps,
+                             noise_c=noise_c, seed=seed, q0=q_init,
+                             joint_limit_stop=limit_stop, friction=friction)
+        self.effort_limit = np.asarray(self.model.effort_limit, float)
+
+        # Preallocated buffers and the reused message (no per-tick allocation).
+        self._tau = np.zeros(n)
+        self._zeros = np.zeros(n)
+        self._safe_acc = np.zeros(n)
+        self._t_ns = 0
+        self._dt_ns = int(round(self.dt * 1e9))
+        self._js = JointState()
+        self._js.name = list(self.model.joint_names)
+        self._js.position = [0.0] * n
+        self._js.velocity = [0.0] * n
+        self._js.effort = [0.0] * n
+        self._pos = np.frombuffer(self._js.position, dtype=np.float64)
+        self._vel = np.frombuffer(self._js.velocity, dtype=np.float64)
+        self._eff = np.frombuffer(self._js.effort, dtype=np.float64)
+        self._clock_msg = Clock()
+        self._waiting_key = -1
+
+        # Counters for /diagnostics.
+        self.ticks = 0
+        self.republished = 0
+        self.stale_commands = 0
+        self.bad_commands = 0
+        self.late_commands = 0
+        self.missing_commands = 0
+        self.overruns = 0
+        self.safe_ticks = 0
+        self.safe_active = False
+        self.diverged = ""
+        self._answered = False        # realtime: the last published state got its command
+        self._last_command_tick = -1  # realtime: tick of the last valid command (on time or late)
+        self._steps_seen = 0
+
+        self._state_pub = self.create_publisher(JointState, state_topic, STATE_PUB_QOS)
+        self._cmd_sub = self.create_subscription(Float64MultiArray, cmd_topic, self._on_command,
+                                                 STATE_QOS)
+        self.diag = Diagnostics(self, "aac_ros/sim_arm")
+        self._steady = steady_clock()
+        self._wall0 = time.perf_counter()
+        self._ticks0 = 0
+        if self.mode == "lockstep":
+            if self.get_parameter("use_sim_time").value:
+                raise UserError(f"{self.NODE_NAME}: use_sim_time must be false: in lockstep "
+                                "this node is the /clock source")
+            # deep writer history like /joint_states: a stalled recorder can still catch up
+            self._clock_pub = self.create_publisher(Clock, "/clock", STATE_PUB_QOS)
+            self._timer = self.create_timer(self.lockstep_timeout, self._lockstep_watchdog,
+                                            clock=self._steady)
+            self._publish_state()
+        else:
+            if self.get_parameter("use_sim_time").value:
+                raise UserError(f"{self.NODE_NAME}: use_sim_time must be false in realtime mode "
+                                "(the loop runs on the steady clock)")
+            self._clock_pub = None
+            self._timeout_ticks = max(1, int(round(self.command_timeout / self.dt)))
+            self._last_tick_wall = 0.0
+            self._timer = self.create_timer(self.dt, self._realtime_tick, clock=self._steady)
+        self._diag_timer = self.create_timer(1.0 / diag_rate, self._publish_diagnostics,
+                                             clock=self._steady)
+        self.get_logger().info(
+            f"{self.mode} simulation of {n} joints ({', '.join(self.model.joint_names)}), "
+            f"dt={self.dt:g} s, noise c={noise_c:g}, seed={seed}")
+
+    # ---- state publication ------------------------------------------------------------------
+    def _publish_state(self) -> None:
+        js = self._js
+        if self.mode == "lockstep":
+            set_stamp_ns(self._clock_msg.clock, self._t_ns)
+            self._clock_pub.publish(self._clock_msg)
+            set_stamp_ns(js.header.stamp, self._t_ns)
+        else:
+            js.header.stamp = self.get_clock().now().to_msg()
+        self._pos[:] = self.sim.q
+        self._vel[:] = self.sim.v
+        self._eff[:] = self.sim.last_tau
+        self._waiting_key = stamp_key(js.header.stamp)
+        self._state_pub.publish(js)
+
+    # ---- commands ---------------------------------------------------------------------------
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        data = msg.data
+        if len(data) != self.n:
+            self.bad_commands += 1
+            return
+        if msg.layout.data_offset != self._waiting_key:
+            if self.mode == "lockstep":  # an answer to another state: ignore
+                self.stale_commands += 1
+                return
+            self.late_commands += 1  # realtime: an answer to an older state; still the latest
+        else:
+            self._answered = True
+        self._last_command_tick = self.ticks  # any valid command: the controller is alive
+        self._tau[:] = data
+        if self.mode == "lockstep":
+            self._waiting_key = -1
+            if not self._step():
+                return
+            self._t_ns += self._dt_ns
+            self.ticks += 1
+            if self._pace_ns:
+                self._pace()
+            self._publish_state()
+
+    def _pace(self) -> None:
+        """Hold the lockstep loop to ``lockstep_max_rate`` (sleeps; lockstep only)."""
+        now = time.perf_counter_ns()
+        if self._next_ns == 0 or now - self._next_ns > 100 * self._pace_ns:
+            self._next_ns = now  # (re)start the schedule after a stall
+        self._next_ns += self._pace_ns
+        wait = self._next_ns - now
+        if wait > 0:
+            time.sleep(wait * 1e-9)
+
+    def _lockstep_watchdog(self) -> None:
+        if self.ticks == self._steps_seen:  # no step since the last check: re-publish
+            self.republished += 1
+            self._publish_state()
+        self._steps_seen = self.ticks
+
+    # ---- real time --------------------------------------------------------------------------
+    def _realtime_tick(self) -> None:
+        if not self.context.ok():  # a last timer event during shutdown
+            return
+        now = time.perf_counter()
+        if self._last_tick_wall and now - self._last_tick_wall > 1.5 * self.dt:
+            self.overruns += 1
+        self._last_tick_wall = now
+        if self.ticks > 0 and not self._answered:
+            self.missing_commands += 1
+        self._answered = False
+        if (self._last_command_tick < 0
+                or self.ticks - self._last_command_tick >= self._timeout_ticks):
+            # Safe action: gravity compensation + joint damping (allocates; fault path only).
+            np.multiply(self.sim.v, -self.safe_damping, out=self._safe_acc)
+            np.clip(self.model.inverse_dynamics(self.sim.q, self._zeros, self._safe_acc),
+                    -self.effort_limit, self.effort_limit, out=self._tau)
+            self.safe_ticks += 1
+            if not self.safe_active:
+                self.safe_active = True
+                self._publish_diagnostics()
+        elif self.safe_active:
+            self.safe_active = False
+            self._publish_diagnostics()
+        if not self._step():
+            return
+        self.ticks += 1
+        self._publish_state()
+
+    def _step(self) -> bool:
+        """One simulator step; on divergence stop the loop and report it (False)."""
+        if self.diverged:
+            return False
+        try:
+            self.sim.step(self._tau)
+        except FloatingPointError as exc:
+            self.diverged = str(exc)
+            self.get_logger().error(f"simulation stopped: {exc}")
+            self._timer.cancel()
+            self._publish_diagnostics()
+            return False
+        return True
+
+    # ---- diagnostics ------------------------------------------------------------------------
+    def _publish_diagnostics(self) -> None:
+        wall = time.perf_counter()
+        rate = (self.ticks - self._ticks0) / max(wall - self._wall0, 1e-9)
+        self._wall0, self._ticks0 = wall, self.ticks
+        if self.mode == "lockstep":
+            level, message = OK, "lockstep: running" if self.ticks else "lockstep: waiting for commands"
+        elif self.safe_active:
+            level = WARN
+            message = (f"realtime: safe action (gravity compensation + damping), no command "
+                       f"for {self.command_timeout:g} s")
+        else:
+            level, message = OK, "realtime: running"
+        if self.diverged:
+            level, message = ERROR, f"stopped: {self.diverged}"
+        elif self.bad_commands:
+            level, message = ERROR, f"{message}; {self.bad_commands} commands of wrong length"
+        values: dict[str, Any] = {
+            "mode": self.mode, "sim_time": self._t_ns * 1e-9 if self.mode == "lockstep"
+            else self.sim.t, "ticks": self.ticks, "rate_hz": rate,
+            "republished": self.republished, "stale_commands": self.stale_commands,
+            "bad_commands": self.bad_commands, "late_commands": self.late_commands,
+            "missing_commands": self.missing_commands, "overruns": self.overruns,
+            "safe_action": self.safe_active, "safe_action_ticks": self.safe_ticks,
+        }
+        self.diag.publish(level, message, values)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the ``sim_arm`` node (``ros2 run aac_ros sim_arm`` / ``aac-ros run sim_arm``)."""
+    return run_node(SimArm, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,20 @@
+# Parameters of the planner node (the paper's weights, section VI).
+planner:
+  ros__parameters:
+    urdf_path: ""
+    dt: 0.001                 # s
+    task_window: 0.3          # s after each target time
+    p_angle: 200000.0
+    p_integral: 500.0
+    p_velocity: 500.0
+    q: 1.0
+    noise_c: 0.0              # noise assumed by the planner (changes the value, not the gains)
+    discount: 0.0             # lambda, s (0 = none)
+    max_horizon: 10.0         # s, last time + task window
+    start_tolerance: 0.1      # s, accepted start in the past
+    plan_decimation: 10       # /aac/plan: every 10th step (10 ms)
+    goal_topic: /aac/goal
+    joint_states_topic: /joint_states
+    policy_topic: /aac/policy
+    plan_topic: /aac/plan
+    diagnostics_rate: 1.0

@@ -1,0 +1,21 @@
+# Parameters of the sim_arm node (ROS 2 params file; load with --ros-args --params-file).
+sim_arm:
+  ros__parameters:
+    mode: lockstep            # lockstep (sim time, /clock, deterministic) | realtime (1 kHz wall)
+    urdf_path: ""             # "" = the package's config/human_arm.urdf
+    dt: 0.001                 # s
+    integrator: rk4           # rk4 | gl4
+    substeps: 1
+    noise_c: 0.0              # additive acceleration noise c (the paper uses 10)
+    seed: 0
+    # shoulder flexion/abduction/rotation, elbow flexion/pronation, wrist flexion/deviation (rad)
+    initial_positions: [0.3, 0.4, 0.0, 1.3, 0.0, 0.0, 0.0]
+    friction: 0.0             # N m s/rad
+    joint_limit_stop: true
+    lockstep_max_rate: 0.0    # lockstep ticks per wall second at most (0 = as fast as possible)
+    lockstep_timeout: 0.2     # s (wall): re-publish the state if its command has not arrived
+    command_timeout: 0.05     # s, realtime: safe action (gravity compensation + damping) after this
+    safe_damping: 10.0        # 1/s, realtime safe action tau = g(q) - d M(q) v
+    joint_states_topic: /joint_states
+    command_topic: /effort_controller/commands
+    diagnostics_rate: 1.0     # Hz
