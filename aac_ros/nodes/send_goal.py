@@ -131,7 +131,11 @@ class GoalClient:
     def planner_ready(self) -> bool:
         """A planner is up: someone subscribes to goals *and* publishes policies (the recorder
         also subscribes to goals; the planner creates its publishers after the numba warm-up)."""
-        return (self._pub.get_subscription_count() > 0
+        # Matched to *every* goal subscription the graph knows of: another subscriber (the
+        # recorder) can match first, and a volatile goal published before the planner's own
+        # subscription has matched is lost.
+        known = self.node.count_subscribers(self._pub.topic_name)
+        return (known > 0 and self._pub.get_subscription_count() >= known
                 and self.node.count_publishers(self._policy_topic) > 0)
 
     def wait_for_planner(self, timeout: float) -> bool:
