@@ -105,17 +105,22 @@ class Stack:
         return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
 
     def stop(self, timeout: float = 10.0) -> dict[str, int]:
-        """SIGINT every child, wait up to ``timeout`` s, SIGKILL the rest; returns exit codes."""
-        for p in self.procs.values():
+        """Stop the children source first: sim_arm, then controller and planner, the recorder
+        last (so it receives and writes the tail of every topic). Each gets SIGINT and up to
+        ``timeout`` s, then SIGKILL; returns exit codes."""
+        order = [n for n in ("sim_arm", "controller", "planner", "recorder") if n in self.procs]
+        order += [n for n in self.procs if n not in order]
+        for name in order:
+            p = self.procs[name]
+            if name == "recorder" and p.poll() is None:
+                time.sleep(0.5)  # let in-flight messages of the stopped publishers arrive
             if p.poll() is None:
                 try:
                     p.send_signal(signal.SIGINT)
                 except ProcessLookupError:
                     pass
-        end = time.monotonic() + timeout
-        for p in self.procs.values():
             try:
-                p.wait(max(0.1, end - time.monotonic()))
+                p.wait(timeout)
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait(5)

@@ -48,6 +48,15 @@ def recorded_reach(tmp_path_factory):
         assert client.wait_until(lambda: bool(stack.dead()) or (
             client.planner_ready() and client.state_ns >= 0
             and node.get_clock().now().nanoseconds > 0), 120.0), f"stack did not come up; logs in {out}"
+
+        def subscribed(topic: str, who: str) -> bool:
+            return any(i.node_name == who for i in node.get_subscriptions_info_by_topic(topic))
+
+        # the recorder subscribes when its graph poll sees a topic; the planner needs a state
+        assert client.wait_until(lambda: subscribed("/joint_states", "recorder")
+                                 and subscribed("/effort_controller/commands", "recorder")
+                                 and subscribed("/joint_states", "planner"), 60.0)
+        client.spin_for(0.5)
         target = np.array([0.6, 0.4, 0.0, 1.0, 0.0, 0.2, 0.0])
         start_ns = node.get_clock().now().nanoseconds + 300_000_000
         ack = client.send("bag-reach", JOINTS, [target], [0.6], start_ns, timeout=30.0)
@@ -87,11 +96,16 @@ def test_bag_holds_every_topic_and_one_state_and_command_per_step(recorded_reach
     # lockstep: one command per published state, matched by the handshake key the controller
     # copies into layout.data_offset (the recorder may have subscribed to the commands a few
     # ticks before the states; the last state may be unanswered at shutdown)
+    # and the graph poll subscribes to the two topics in either order: compare from the first
+    # state whose command is in the bag)
     keys = (stamps // 1000) % 2**32
     cmd_keys = np.array([m.layout.data_offset for m in msgs["/effort_controller/commands"]])
-    answered = np.isin(cmd_keys, keys).sum()
-    assert len(stamps) - 1 <= answered <= len(stamps), (len(stamps), answered)
-    assert np.isin(keys[:-1], cmd_keys).all(), "a recorded state without its recorded command"
+    has_cmd = np.isin(keys, cmd_keys)
+    first = int(np.argmax(has_cmd))
+    assert stamps[first] < start_ns, "commands recorded only after the move started"
+    assert has_cmd[first:-1].all(), "a recorded state without its recorded command"
+    in_range = np.isin(cmd_keys, keys[first:])
+    assert len(stamps) - first - 1 <= in_range.sum() <= len(stamps) - first
     assert len(msgs["/clock"]) >= len(ticks) - 1
     # the arm reached the goal: the recorded states say so (end of the task window)
     js = msgs["/joint_states"]

@@ -134,9 +134,11 @@ class GoalClient:
         # Matched to *every* goal subscription the graph knows of: another subscriber (the
         # recorder) can match first, and a volatile goal published before the planner's own
         # subscription has matched is lost.
-        known = self.node.count_subscribers(self._pub.topic_name)
-        return (known > 0 and self._pub.get_subscription_count() >= known
-                and self.node.count_publishers(self._policy_topic) > 0)
+        subs = self.node.get_subscriptions_info_by_topic(self._pub.topic_name)
+        pubs = self.node.get_publishers_info_by_topic(self._policy_topic)
+        planners = {(i.node_namespace, i.node_name) for i in pubs}
+        return (any((i.node_namespace, i.node_name) in planners for i in subs)
+                and self._pub.get_subscription_count() >= len(subs))
 
     def wait_for_planner(self, timeout: float) -> bool:
         """Wait until :meth:`planner_ready`."""
