@@ -1,0 +1,817 @@
+"""``aac-ros bench loop``: speed and timing of the node loop (separate processes, real DDS).
+
+Phases (progress on stderr, JSON on stdout and in ``--json FILE``):
+
+1. **lockstep** — sim_arm (lockstep, 7-DOF arm) + controller + recorder (+ planner for phase 2),
+   all on sim time. ``lockstep_steps_per_s`` = sim steps per wall-clock second, from the
+   ``ticks`` counter the sim reports on ``/diagnostics`` (difference of two reports
+   ``--lockstep-seconds`` apart; ``lockstep_realtime_factor`` = sim s per wall s).
+2. **planner** — ``--goals`` valid goals, one at a time, into the running lockstep stack;
+   ``plan_latency_*`` = wall time from the probe publishing the goal to the probe receiving
+   its ``/aac/policy`` message (includes DDS transport of the goal and of the policy array);
+   the planner's own solve time is added when its acknowledgement reports one.
+3. **real time** — sim_arm (realtime, 1 kHz steady clock) + controller for
+   ``--realtime-seconds``. ``realtime_on_time_fraction`` = 1 − missing/ticks from the sim's
+   diagnostics (a tick is *missing* when the command answering the previous state had not
+   arrived by the next 1 ms tick). ``realtime_latency_*`` = wall time between a probe
+   subscriber receiving a state and receiving the command that answers it (matched by the
+   stamp key in ``layout.data_offset``): the controller's response time plus the difference
+   of two DDS deliveries to the probe, measured in a third process (so an upper-bound-ish
+   estimate on a loaded machine).
+
+``controller_tick_*``: the controller's compute time per tick from its diagnostics when it
+reports one (``controller_tick_source = "controller diagnostics"``), otherwise the core
+``PolicyTracker.acceleration`` + ``TorqueMap`` timed in this process over a tracked plan
+(``controller_tick_source = "in-process core timing (fallback)"``).
+
+Helpers shared with ``aac-ros bench soak`` and the stack-level tests (test/ros_harness.py):
+
+* :class:`NodeProcess` — one node in its own process (``python -m aac_ros.cli run EXE
+  --ros-args ...``), logs to files, stopped with SIGINT → SIGTERM → SIGKILL.
+* :class:`Probe` — an rclpy node spinning in a background thread (own context) that records
+  what the stack publishes (``/diagnostics``, ``/joint_states``, commands, policies, plans) and
+  can publish goals. It measures wall time with ``time.perf_counter`` (it is a benchmark/test
+  instrument, not a node of the product).
+* :func:`rss_kib` — resident set size of a process from ``/proc/<pid>/status`` (``VmRSS``).
+
+Nothing here is on the product's 1 kHz path.
+"""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+
+
+def rss_kib(pid: int) -> int | None:
+    """``VmRSS`` of process ``pid`` in KiB (``None`` if the process is gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _param_text(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_param_text(v) if not isinstance(v, str) else f"'{v}'"
+                               for v in value) + "]"
+    return str(value)
+
+
+class NodeProcess:
+    """One aac_ros node in its own process.
+
+    Parameters
+    ----------
+    exe
+        Executable name (``sim_arm``, ``controller``, ...).
+    params
+        ``-p name:=value`` parameters.
+    log_dir
+        Directory for ``<label>.out`` / ``<label>.err``.
+    env
+        Environment (default: this process's).
+    ros_args
+        Extra arguments after ``--ros-args`` (e.g. ``["--params-file", f]``).
+    label
+        Name of the log files (default ``exe``).
+    """
+
+    def __init__(self, exe: str, params: Mapping[str, Any] | None = None, *,
+                 log_dir: str | os.PathLike | None = None, env: Mapping[str, str] | None = None,
+                 ros_args: Sequence[str] = (), label: str | None = None,
+                 python: str = sys.executable, args: Sequence[str] = ()) -> None:
+        self.exe = exe
+        self.label = label or exe
+        self.log_dir = Path(log_dir or tempfile.mkdtemp(prefix="aac_ros_procs_"))
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        cmd = [python, "-m", "aac_ros.cli", "run", exe, *args]
+        ros = list(ros_args)
+        for k, v in (params or {}).items():
+            ros += ["-p", f"{k}:={_param_text(v)}"]
+        if ros:
+            cmd += ["--ros-args", *ros]
+        self.cmd = cmd
+        self.out_path = self.log_dir / f"{self.label}.out"
+        self.err_path = self.log_dir / f"{self.label}.err"
+        e = dict(os.environ if env is None else env)
+        e.setdefault("PYTHONUNBUFFERED", "1")
+        self._out = open(self.out_path, "wb")
+        self._err = open(self.err_path, "wb")
+        self.proc = subprocess.Popen(cmd, stdout=self._out, stderr=self._err, env=e,
+                                     stdin=subprocess.DEVNULL, start_new_session=True)
+        self.pid = self.proc.pid
+
+    def alive(self) -> bool:
+        """Whether the process is still running."""
+        return self.proc.poll() is None
+
+    def send(self, sig: int) -> None:
+        """Send a signal to the node process (only if it is still running)."""
+        if self.alive():
+            os.kill(self.pid, sig)
+
+    def kill9(self) -> None:
+        """``kill -9`` and reap."""
+        self.send(signal.SIGKILL)
+        self.proc.wait(timeout=10)
+        self._close_logs()
+
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 10.0) -> int:
+        """Stop with ``sig``, then SIGTERM, then SIGKILL; returns the exit code."""
+        for s, t in ((sig, timeout), (signal.SIGTERM, 3.0), (signal.SIGKILL, 5.0)):
+            if not self.alive():
+                break
+            try:
+                os.kill(self.pid, s)
+            except ProcessLookupError:
+                break
+            try:
+                self.proc.wait(timeout=t)
+            except subprocess.TimeoutExpired:
+                continue
+        rc = self.proc.wait(timeout=5)
+        self._close_logs()
+        return rc
+
+    def wait(self, timeout: float) -> int:
+        """Wait for the process to exit by itself; returns its exit code."""
+        rc = self.proc.wait(timeout=timeout)
+        self._close_logs()
+        return rc
+
+    def _close_logs(self) -> None:
+        for f in (self._out, self._err):
+            try:
+                f.close()
+            except OSError:
+                pass
+
+    def stderr(self) -> str:
+        """What the process wrote on stderr so far."""
+        try:
+            return self.err_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def stdout(self) -> str:
+        try:
+            return self.out_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def rss_kib(self) -> int | None:
+        return rss_kib(self.pid)
+
+
+def stop_all(procs: Iterable[NodeProcess | None]) -> None:
+    """Stop every process that is still running (SIGINT first), ignoring errors."""
+    for p in procs:
+        if p is None:
+            continue
+        try:
+            p.stop()
+        except Exception:  # noqa: BLE001 - cleanup must go on
+            try:
+                p.proc.kill()
+            except Exception:  # noqa: BLE001
+                pass
+
+
+@dataclass
+class Status:
+    """One received ``DiagnosticStatus``."""
+
+    wall: float
+    stamp_ns: int
+    name: str
+    level: int
+    message: str
+    values: dict[str, str]
+
+
+@dataclass
+class PolicyInfo:
+    """Header of one received ``/aac/policy`` message."""
+
+    wall: float
+    plan_id: int
+    start_ns: int
+    dt: float
+    n: int
+    steps: int
+    final_target: np.ndarray
+    data: np.ndarray | None = None
+
+
+class Probe:
+    """A recording rclpy node in a background thread (its own context).
+
+    Parameters
+    ----------
+    name
+        Node name.
+    joint_states, commands, policies, plans
+        Subscribe to ``/joint_states``, ``/effort_controller/commands``, ``/aac/policy``,
+        ``/aac/plan`` (diagnostics are always recorded).
+    keep_policy_data
+        Keep the full policy array of each received plan.
+    answer
+        Stand-in controller (for tests of the sim and the recorder only): answer every joint
+        state with a zero-torque command carrying the state's stamp key, so a lockstep sim
+        advances.
+    clock
+        Subscribe to ``/clock`` (best effort, latest only) so :meth:`stamp_ns` follows sim time
+        without the cost of deserialising every joint state.
+    latency
+        Match each command to the state it answers (``layout.data_offset`` = stamp key) and
+        record the wall time from the probe receiving the state to it receiving the command.
+    """
+
+    def __init__(self, name: str = "aac_probe", *, joint_states: bool = True,
+                 commands: bool = True, policies: bool = True, plans: bool = False,
+                 keep_policy_data: bool = False, latency: bool = False,
+                 answer: bool = False, clock: bool = False,
+                 state_topic: str = "/joint_states",
+                 command_topic: str = "/effort_controller/commands") -> None:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.executors import SingleThreadedExecutor
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64MultiArray
+        from trajectory_msgs.msg import JointTrajectory
+
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        from aac_ros.nodes.common import DIAG_QOS, GOAL_QOS, LATCHED_QOS, STATE_QOS
+        from aac_ros.paths import ensure_ament_prefix
+
+        # deep reader queues: a probe in a busy Python process must not drop samples itself
+        deep = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+
+        ensure_ament_prefix()
+        self._rclpy = rclpy
+        self.lock = threading.Lock()
+        self.statuses: list[Status] = []
+        self.status_counts: dict[str, int] = defaultdict(int)
+        self.js_count = 0
+        self.js_stamp_ns = -1
+        self.js_position: np.ndarray | None = None
+        self.js_velocity: np.ndarray | None = None
+        self.js_names: list[str] = []
+        self.js_log: list[tuple[int, np.ndarray]] | None = None
+        self.cmd_count = 0
+        self.cmd_last: np.ndarray | None = None
+        self.cmd_abs_max: np.ndarray | None = None
+        self.cmd_wall = 0.0
+        self.policies: list[PolicyInfo] = []
+        self.plan_count = 0
+        self.plans: list[tuple[float, str, list[str], np.ndarray, np.ndarray]] = []
+        self.diag_count = 0
+        self.keep_policy_data = keep_policy_data
+        self.latency = latency
+        self._state_wall: dict[int, float] = {}
+        self.latencies: list[float] = []
+        self._key = None
+        self.answer = answer
+
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node(f"{name}_{os.getpid()}_{id(self) % 10000}",
+                                      context=self.context)
+        n = self.node
+        n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, DIAG_QOS)
+        from aac_ros.nodes.common import stamp_key
+        self._key = stamp_key
+        if joint_states or answer:
+            n.create_subscription(JointState, state_topic, self._on_js, deep)
+        if clock:
+            from rosgraph_msgs.msg import Clock as ClockMsg
+            n.create_subscription(ClockMsg, "/clock", self._on_clock, QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=1,
+                reliability=ReliabilityPolicy.BEST_EFFORT))
+        if answer:
+            self._answer_pub = n.create_publisher(Float64MultiArray, command_topic, STATE_QOS)
+            self._answer_msg = Float64MultiArray()
+        if commands:
+            n.create_subscription(Float64MultiArray, command_topic, self._on_cmd, deep)
+        if policies:
+            n.create_subscription(Float64MultiArray, "/aac/policy", self._on_policy, LATCHED_QOS)
+        if plans:
+            n.create_subscription(JointTrajectory, "/aac/plan", self._on_plan, LATCHED_QOS)
+        self.goal_pub = n.create_publisher(JointTrajectory, "/aac/goal", GOAL_QOS)
+        self._JointTrajectory = JointTrajectory
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(n)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    # -- spinning --------------------------------------------------------------------------
+    def _spin(self) -> None:
+        try:
+            while self.context.ok():
+                self.executor.spin_once(timeout_sec=0.05)
+        except Exception:  # noqa: BLE001 - shutdown races
+            pass
+
+    def close(self) -> None:
+        """Stop the thread and shut the context down."""
+        try:
+            self._rclpy.shutdown(context=self.context)
+        except Exception:  # noqa: BLE001
+            pass
+        self._thread.join(timeout=5)
+        try:
+            self.executor.shutdown()
+            self.node.destroy_node()
+        except Exception:  # noqa: BLE001
+            pass
+
+    def __enter__(self) -> "Probe":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- callbacks -------------------------------------------------------------------------
+    def _on_diag(self, msg) -> None:
+        wall = time.perf_counter()
+        stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+        with self.lock:
+            self.diag_count += 1
+            for st in msg.status:
+                level = st.level[0] if isinstance(st.level, (bytes, bytearray)) else int(st.level)
+                self.statuses.append(Status(wall, stamp, st.name, int(level), st.message,
+                                            {kv.key: kv.value for kv in st.values}))
+                self.status_counts[st.name] += 1
+
+    def _on_js(self, msg) -> None:
+        wall = time.perf_counter()
+        stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+        pos = np.array(msg.position, dtype=float)
+        if self.answer:
+            m = self._answer_msg
+            if len(m.data) != len(pos):
+                m.data = [0.0] * len(pos)
+            m.layout.data_offset = self._key(msg.header.stamp)
+            self._answer_pub.publish(m)
+        with self.lock:
+            self.js_count += 1
+            self.js_stamp_ns = stamp
+            self.js_position = pos
+            self.js_velocity = np.array(msg.velocity, dtype=float)
+            if not self.js_names:
+                self.js_names = list(msg.name)
+            if self.js_log is not None:
+                self.js_log.append((stamp, pos))
+            if self.latency:
+                self._state_wall[self._key(msg.header.stamp)] = wall
+                if len(self._state_wall) > 4096:
+                    for k in list(self._state_wall)[:2048]:
+                        del self._state_wall[k]
+
+    def _on_clock(self, msg) -> None:
+        t = int(msg.clock.sec) * 1_000_000_000 + int(msg.clock.nanosec)
+        if t > self.js_stamp_ns:
+            self.js_stamp_ns = t
+
+    def _on_cmd(self, msg) -> None:
+        wall = time.perf_counter()
+        data = np.array(msg.data, dtype=float)
+        with self.lock:
+            self.cmd_count += 1
+            self.cmd_last = data
+            self.cmd_wall = wall
+            if data.size:
+                a = np.abs(data)
+                if self.cmd_abs_max is None or self.cmd_abs_max.shape != a.shape:
+                    self.cmd_abs_max = a
+                else:
+                    np.maximum(self.cmd_abs_max, a, out=self.cmd_abs_max)
+            if self.latency:
+                t0 = self._state_wall.pop(int(msg.layout.data_offset), None)
+                if t0 is not None:
+                    self.latencies.append(wall - t0)
+
+    def _on_policy(self, msg) -> None:
+        wall = time.perf_counter()
+        data = np.asarray(msg.data, dtype=float)
+        try:
+            n = int(data[5])
+            info = PolicyInfo(wall, int(data[1]), int(data[2]) * 1_000_000_000 + int(data[3]),
+                              float(data[4]), n, int(data[6]), data[8:8 + n].copy(),
+                              data.copy() if self.keep_policy_data else None)
+        except (IndexError, ValueError):
+            return
+        with self.lock:
+            self.policies.append(info)
+
+    def _on_plan(self, msg) -> None:
+        wall = time.perf_counter()
+        first = np.array(msg.points[0].positions, float) if msg.points else np.zeros(0)
+        last = np.array(msg.points[-1].positions, float) if msg.points else np.zeros(0)
+        with self.lock:
+            self.plan_count += 1
+            self.plans.append((wall, msg.header.frame_id, list(msg.joint_names), first, last))
+
+    # -- queries ---------------------------------------------------------------------------
+    def wait_for(self, pred: Callable[[], Any], timeout: float, poll: float = 0.02) -> Any:
+        """Poll ``pred`` (called under no lock) until truthy; returns its value or ``None``."""
+        end = time.monotonic() + timeout
+        while True:
+            v = pred()
+            if v:
+                return v
+            if time.monotonic() > end:
+                return None
+            time.sleep(poll)
+
+    def find_status(self, pred: Callable[[Status], bool], since: float = 0.0) -> Status | None:
+        """The first recorded status (received at or after ``since``, wall) matching ``pred``."""
+        with self.lock:
+            items = list(self.statuses)
+        for st in items:
+            if st.wall >= since and pred(st):
+                return st
+        return None
+
+    def wait_status(self, pred: Callable[[Status], bool], timeout: float,
+                    since: float = 0.0) -> Status | None:
+        """Wait for a status matching ``pred``."""
+        return self.wait_for(lambda: self.find_status(pred, since), timeout)
+
+    def latest_status(self, name_part: str) -> Status | None:
+        """The last status whose name contains ``name_part``."""
+        with self.lock:
+            for st in reversed(self.statuses):
+                if name_part in st.name:
+                    return st
+        return None
+
+    def position(self) -> np.ndarray | None:
+        with self.lock:
+            return None if self.js_position is None else self.js_position.copy()
+
+    def stamp_ns(self) -> int:
+        with self.lock:
+            return self.js_stamp_ns
+
+    def wait_states(self, count: int = 1, timeout: float = 30.0) -> bool:
+        """Wait until ``count`` more joint states have arrived."""
+        with self.lock:
+            target = self.js_count + count
+        return bool(self.wait_for(lambda: self.js_count >= target, timeout))
+
+    def wait_sim_time(self, dt_s: float, timeout: float) -> bool:
+        """Wait until the joint-state stamps have advanced by ``dt_s`` seconds."""
+        t0 = self.stamp_ns()
+        return bool(self.wait_for(lambda: self.stamp_ns() >= t0 + dt_s * 1e9 and t0 >= 0,
+                                  timeout))
+
+    def send_goal(self, joint_names: Sequence[str], positions: Sequence[Sequence[float]],
+                  times: Sequence[float], goal_id: str = "", start_ns: int = 0) -> float:
+        """Publish a goal on ``/aac/goal``; returns the wall time of publication."""
+        from builtin_interfaces.msg import Duration
+        from trajectory_msgs.msg import JointTrajectoryPoint
+
+        msg = self._JointTrajectory()
+        msg.header.frame_id = goal_id
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(start_ns), 1_000_000_000)
+        msg.joint_names = list(joint_names)
+        for row, t in zip(positions, times):
+            p = JointTrajectoryPoint()
+            p.positions = [float(v) for v in row]
+            if math.isfinite(t):
+                sec = math.floor(t)
+                nsec = int(round((t - sec) * 1e9))
+                if nsec >= 1_000_000_000:
+                    sec, nsec = sec + 1, nsec - 1_000_000_000
+                if -2**31 <= sec < 2**31:
+                    p.time_from_start = Duration(sec=int(sec), nanosec=int(nsec))
+            points = list(msg.points)
+            points.append(p)
+            msg.points = points
+        wall = time.perf_counter()
+        self.goal_pub.publish(msg)
+        return wall
+
+    def wait_planner_ready(self, timeout: float = 120.0) -> bool:
+        """Wait for the planner's periodic status ``ready`` (it has joint states and its
+        numba kernels are compiled — that can take a minute after a core change) and for its
+        goal subscription."""
+        st = self.wait_status(lambda s: s.name == "aac_ros/planner"
+                              and s.message.startswith("ready"), timeout)
+        return st is not None and self.wait_subscribers(timeout)
+
+    def wait_subscribers(self, timeout: float = 10.0) -> bool:
+        """Wait until something subscribes to ``/aac/goal`` (the planner).
+
+        Then a little longer: the subscription is seen before the reliable match is complete
+        on both sides, and a goal published in between can be lost.
+        """
+        ok = bool(self.wait_for(lambda: self.goal_pub.get_subscription_count() > 0, timeout))
+        if ok:
+            time.sleep(0.5)
+        return ok
+
+
+def percentile(values: Sequence[float], q: float) -> float:
+    """``np.percentile`` that returns NaN for an empty sequence."""
+    return float(np.percentile(values, q)) if len(values) else float("nan")
+
+
+# =============================================================================================
+# ``aac-ros bench loop``
+# =============================================================================================
+
+BENCH_DOC = __doc__
+
+
+def _status_number(st: Status | None, *keys: str) -> float | None:
+    if st is None:
+        return None
+    for key in keys:
+        if key in st.values:
+            try:
+                return float(st.values[key])
+            except ValueError:
+                pass
+    return None
+
+
+def _find_value(st: Status | None, must: Sequence[str]) -> tuple[str, float] | None:
+    """First value whose key contains every word in ``must`` (and parses as a number)."""
+    if st is None:
+        return None
+    for k, v in st.values.items():
+        if all(w in k for w in must):
+            try:
+                return k, float(v)
+            except ValueError:
+                continue
+    return None
+
+
+def _seconds(key: str, value: float) -> float:
+    """A diagnostics value in seconds, from the unit suffix of its key (_us, _ms, _s)."""
+    return value * (1e-6 if key.endswith("_us") else 1e-3 if key.endswith("_ms") else 1.0)
+
+
+def isolate_domain() -> str:
+    """Run on a private ROS domain (unless ``ROS_DOMAIN_ID`` is set) and localhost discovery,
+    so a benchmark neither disturbs nor is disturbed by other ROS processes."""
+    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 200))
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    return os.environ["ROS_DOMAIN_ID"]
+
+
+def _wait_diag(probe: Probe, name_part: str, timeout: float, since: float = 0.0,
+               pred: Callable[[Status], bool] | None = None) -> Status | None:
+    return probe.wait_status(lambda st: name_part in st.name and (pred is None or pred(st)),
+                             timeout, since)
+
+
+def _sim_ticks(st: Status | None) -> int:
+    v = _status_number(st, "ticks")
+    return int(v) if v is not None else -1
+
+
+def _measure_sim_rate(probe: Probe, seconds: float, timeout: float) -> dict[str, float]:
+    """Two sim diagnostics reports ``seconds`` apart: steps per wall second, sim/wall."""
+    first = _wait_diag(probe, "sim_arm", timeout, since=time.perf_counter(),
+                       pred=lambda st: _sim_ticks(st) > 0)
+    if first is None:
+        raise RuntimeError("sim_arm reports no progress on /diagnostics")
+    last = _wait_diag(probe, "sim_arm", seconds + timeout, since=first.wall + seconds)
+    if last is None:
+        raise RuntimeError("sim_arm stopped reporting on /diagnostics")
+    wall = last.wall - first.wall
+    d_ticks = _sim_ticks(last) - _sim_ticks(first)
+    d_sim = (_status_number(last, "sim_time") or 0.0) - (_status_number(first, "sim_time") or 0.0)
+    return {"steps_per_s": d_ticks / wall, "realtime_factor": d_sim / wall, "wall_s": wall,
+            "ticks": d_ticks, "first": first, "last": last}
+
+
+def _random_goal(model, rng: np.random.Generator, flight: float) -> list[float]:
+    lo, hi = model.position_lower, model.position_upper
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    return list(mid + 0.4 * half * rng.uniform(-1, 1, model.n))
+
+
+def core_tick_timing(n_ticks: int = 2000, seed: int = 0) -> dict[str, float]:
+    """Time ``PolicyTracker.acceleration`` + ``TorqueMap`` per tick on the 7-DOF arm (s)."""
+    from aac_ros.core import riccati as R
+    from aac_ros.core.model import ArmModel, TorqueMap
+    from aac_ros.core.policy import Policy, PolicyTracker
+
+    model = ArmModel.default()
+    rng = np.random.default_rng(seed)
+    target = np.asarray(_random_goal(model, rng, 1.0))
+    problem = R.reach_problem(target[None], [1.0], dt=1e-3, window=0.3)
+    sol = R.solve(problem)
+    T = sol.steps
+    xi = np.repeat(target[None], T, axis=0)
+    pol = Policy.from_solution(sol, xi, target, plan_id=1, start_ns=0)
+    tracker = PolicyTracker(model.n, R.hold_gains(1e-3), dt=1e-3)
+    tracker.set_policy(pol)
+    tmap = TorqueMap(model)
+    q = np.clip(np.zeros(model.n), model.position_lower, model.position_upper)
+    v = np.zeros(model.n)
+    out = np.empty(n_ticks)
+    for k in range(n_ticks):
+        t_ns = (k % T) * 1_000_000
+        t0 = time.perf_counter()
+        u = tracker.acceleration(t_ns, q, v)
+        tmap(q, v, u)
+        out[k] = time.perf_counter() - t0
+    return {"median_s": float(np.median(out)), "p99_s": float(np.percentile(out, 99)),
+            "ticks": n_ticks}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    import argparse
+
+    from aac_ros.bench.common import machine, progress, versions, write_json
+    from aac_ros.core.model import ArmModel
+
+    ap = argparse.ArgumentParser(prog="aac-ros bench loop", description=BENCH_DOC.splitlines()[0])
+    ap.add_argument("--json", metavar="FILE", help="also write the JSON here")
+    ap.add_argument("--lockstep-seconds", type=float, default=10.0,
+                    help="wall seconds of lockstep measurement")
+    ap.add_argument("--realtime-seconds", type=float, default=30.0,
+                    help="wall seconds of the 1 kHz real-time run (0 = skip)")
+    ap.add_argument("--goals", type=int, default=20, help="goals for the planner latency")
+    ap.add_argument("--flight", type=float, default=1.0, help="goal time of each goal, s")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--log-dir", default=None, help="node logs and the bag (default: a temp dir)")
+    ap.add_argument("--startup-timeout", type=float, default=180.0,
+                    help="s to wait for the nodes (the planner compiles numba kernels once)")
+    args = ap.parse_args(list(argv) if argv is not None else None)
+    if args.lockstep_seconds <= 0 or args.realtime_seconds < 0 or args.goals < 1:
+        from aac_ros.errors import UserError
+
+        raise UserError("--lockstep-seconds must be > 0, --realtime-seconds >= 0, --goals >= 1")
+    domain = isolate_domain()
+    log_dir = Path(args.log_dir or tempfile.mkdtemp(prefix="aac_ros_bench_loop_"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    model = ArmModel.default()
+    rng = np.random.default_rng(args.seed)
+    env = dict(os.environ)
+    sim_env = env
+    result: dict[str, Any] = {"benchmark": "loop", "settings": {
+        "lockstep_seconds": args.lockstep_seconds, "realtime_seconds": args.realtime_seconds,
+        "goals": args.goals, "flight_s": args.flight, "seed": args.seed, "dof": model.n,
+        "dt_s": 1e-3, "executor": os.environ.get("AAC_ROS_EXECUTOR", "node default"),
+        "ros_domain_id": domain}}
+    result["sources"] = {
+        "lockstep_steps_per_s": "sim_arm /diagnostics 'ticks' over wall time",
+        "realtime_on_time_fraction": "sim_arm /diagnostics: 1 - missing_commands/ticks",
+        "realtime_latency": "probe subscriber: state receipt -> matching command receipt",
+        "plan_latency": "probe: goal publish -> /aac/policy receipt"}
+
+    # ---- phase 1 + 2: lockstep -----------------------------------------------------------
+    progress(f"bench loop: lockstep stack (sim_arm + controller + recorder + planner), logs {log_dir}")
+    probe = Probe("aac_bench_probe", joint_states=False, commands=False, policies=True)
+    procs: list[NodeProcess] = []
+    try:
+        procs.append(NodeProcess("recorder", {"use_sim_time": True,
+                                              "bag_path": str(log_dir / "bag_lockstep")},
+                                 log_dir=log_dir, env=env, label="recorder.lockstep"))
+        procs.append(NodeProcess("sim_arm", {"mode": "lockstep"}, log_dir=log_dir, env=sim_env,
+                                 label="sim_arm.lockstep"))
+        procs.append(NodeProcess("controller", {"use_sim_time": True}, log_dir=log_dir,
+                                 env=env, label="controller.lockstep"))
+        procs.append(NodeProcess("planner", {"use_sim_time": True}, log_dir=log_dir,
+                                 env=env, label="planner.lockstep"))
+        progress("bench loop: waiting for the lockstep loop to run")
+        m = _measure_sim_rate(probe, 2.0, args.startup_timeout)  # warm-up
+        progress(f"bench loop: warm-up {m['steps_per_s']:.0f} steps/s; measuring "
+                 f"{args.lockstep_seconds:g} s")
+        m = _measure_sim_rate(probe, args.lockstep_seconds, 30.0)
+        result["lockstep_steps_per_s"] = m["steps_per_s"]
+        result["lockstep_realtime_factor"] = m["realtime_factor"]
+        result["lockstep_measured_wall_s"] = m["wall_s"]
+        result["lockstep_sim_republished"] = _status_number(m["last"], "republished")
+        ctrl = probe.latest_status("controller")
+        progress(f"bench loop: lockstep {m['steps_per_s']:.0f} steps/s "
+                 f"(x{m['realtime_factor']:.2f} real time)")
+
+        # planner latency
+        if not probe.wait_planner_ready(args.startup_timeout):
+            raise RuntimeError("the planner is not ready (no 'ready' status, no /aac/goal subscription)")
+        lat, solve = [], []
+        for i in range(args.goals):
+            target = _random_goal(model, rng, args.flight)
+            with probe.lock:
+                count = len(probe.policies)
+            gid = f"bench-{i}"
+            t0 = probe.send_goal(model.joint_names, [target], [args.flight], goal_id=gid)
+            got = probe.wait_for(lambda: len(probe.policies) > count, 30.0, poll=0.001)
+            if not got:
+                progress(f"bench loop: goal {gid}: no policy within 30 s")
+                continue
+            with probe.lock:
+                pol = probe.policies[count]
+            lat.append(pol.wall - t0)
+            ack = probe.wait_status(lambda st: "planner" in st.name
+                                    and st.values.get("goal_id") == gid, 2.0, since=t0)
+            s = _find_value(ack, ("solve",))
+            if s is not None:
+                solve.append(_seconds(*s))
+            progress(f"bench loop: goal {i + 1}/{args.goals}: policy after {lat[-1] * 1e3:.1f} ms")
+        result["plan_latency_median_s"] = float(np.median(lat)) if lat else None
+        result["plan_latency_p99_s"] = percentile(lat, 99) if lat else None
+        result["plan_latency_max_s"] = float(np.max(lat)) if lat else None
+        result["plan_goals_answered"] = len(lat)
+        result["planner_reported_solve_median_s"] = float(np.median(solve)) if solve else None
+        ctrl = probe.latest_status("controller") or ctrl
+        result["controller_diagnostics_lockstep"] = ctrl.values if ctrl else None
+    finally:
+        stop_all(reversed(procs))
+        probe.close()
+    rc = [p.proc.returncode for p in procs]
+    result["lockstep_exit_codes"] = dict(zip([p.label for p in procs], rc))
+
+    # ---- phase 3: real time --------------------------------------------------------------
+    if args.realtime_seconds > 0:
+        progress(f"bench loop: real time 1 kHz for {args.realtime_seconds:g} s (sim_arm + controller)")
+        probe = Probe("aac_bench_probe_rt", joint_states=True, commands=True, policies=False,
+                      latency=True)
+        procs = []
+        try:
+            procs.append(NodeProcess("sim_arm", {"mode": "realtime"}, log_dir=log_dir,
+                                     env=sim_env, label="sim_arm.realtime"))
+            procs.append(NodeProcess("controller", {"use_sim_time": False}, log_dir=log_dir,
+                                     env=env, label="controller.realtime"))
+            first = _wait_diag(probe, "sim_arm", args.startup_timeout, since=time.perf_counter(),
+                               pred=lambda st: _sim_ticks(st) > 0)
+            if first is None:
+                raise RuntimeError("real-time sim_arm reports no ticks")
+            # warm-up: skip the first second of commands
+            first = _wait_diag(probe, "sim_arm", 10.0, since=first.wall + 1.0)
+            with probe.lock:
+                probe.latencies.clear()
+            last = _wait_diag(probe, "sim_arm", args.realtime_seconds + 10.0,
+                              since=first.wall + args.realtime_seconds)
+            with probe.lock:
+                lats = list(probe.latencies)
+            ctrl = probe.latest_status("controller")
+        finally:
+            stop_all(reversed(procs))
+            probe.close()
+        d = {k: (_status_number(last, k) or 0.0) - (_status_number(first, k) or 0.0)
+             for k in ("ticks", "missing_commands", "late_commands", "overruns",
+                       "safe_action_ticks")}
+        wall = last.wall - first.wall
+        ticks = max(d["ticks"], 1.0)
+        result["realtime_on_time_fraction"] = 1.0 - d["missing_commands"] / ticks
+        result["realtime_tick_rate_hz"] = d["ticks"] / wall
+        result["realtime_counts"] = {**d, "wall_s": wall}
+        result["realtime_latency_median_s"] = percentile(lats, 50)
+        result["realtime_latency_p99_s"] = percentile(lats, 99)
+        result["realtime_latency_samples"] = len(lats)
+        result["realtime_latency_source"] = "probe subscriber (state receipt -> matching command receipt)"
+        result["controller_diagnostics_realtime"] = ctrl.values if ctrl else None
+        progress(f"bench loop: real time on-time {result['realtime_on_time_fraction']:.4f}, "
+                 f"latency median {result['realtime_latency_median_s'] * 1e3:.3f} ms")
+
+    # ---- controller compute per tick -----------------------------------------------------
+    diag = result.get("controller_diagnostics_realtime") or result.get(
+        "controller_diagnostics_lockstep") or {}
+    st = Status(0.0, 0, "controller", 0, "", dict(diag))
+    med = _find_value(st, ("compute", "median")) or _find_value(st, ("tick", "median"))
+    p99 = _find_value(st, ("compute", "p99")) or _find_value(st, ("tick", "p99"))
+    if med and p99:
+        result["controller_tick_median_s"] = _seconds(*med)
+        result["controller_tick_p99_s"] = _seconds(*p99)
+        result["controller_tick_source"] = f"controller diagnostics ({med[0]}, {p99[0]})"
+    else:
+        progress("bench loop: controller reports no compute time; timing the core in-process")
+        ct = core_tick_timing(seed=args.seed)
+        result["controller_tick_median_s"] = ct["median_s"]
+        result["controller_tick_p99_s"] = ct["p99_s"]
+        result["controller_tick_source"] = "in-process core timing (fallback): PolicyTracker.acceleration + TorqueMap"
+    result["machine"] = machine()
+    result["versions"] = versions(("rosbags",))
+    write_json(result, args.json)
+    return 0

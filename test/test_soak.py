@@ -1,0 +1,67 @@
+"""Short `aac-ros bench soak` and `aac-ros bench loop` runs, as a user runs them (JSON checks)."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from ros_harness import have_node, run_cli
+
+pytestmark = pytest.mark.skipif(not (have_node("planner") and have_node("controller")),
+                                reason="planner/controller not written yet")
+
+
+def _stdout_json(text: str) -> dict:
+    """The JSON document on stdout (Fast DDS may print its own log lines there first)."""
+    start = text.index("\n{") + 1 if not text.startswith("{") else 0
+    return json.loads(text[start:])
+
+
+@pytest.mark.xfail(reason="lockstep recording is lossy once the loop outruns the recorder: "
+                          "no flow control (docs/requests/reliability.md R6)", strict=False)
+def test_short_soak_zero_loss(tmp_path, ros_env):
+    out = tmp_path / "soak.json"
+    r = run_cli("bench", "soak", "--minutes", "0.5", "--warmup", "4", "--json", str(out),
+                "--log-dir", str(tmp_path / "run"), env=ros_env, timeout=420)
+    assert r.returncode == 0, r.stderr[-4000:]
+    assert "Traceback" not in r.stderr
+    res = json.loads(out.read_text())
+    assert res == _stdout_json(r.stdout)
+    topics = res["topics"]
+    for name in ("/joint_states", "/clock", "/effort_controller/commands", "/aac/goal",
+                 "/aac/policy"):
+        assert topics[name]["published"] > 0, (name, topics)
+        assert topics[name]["recorded"] == topics[name]["published"], (name, topics)
+    assert res["zero_loss"] is True
+    # a goal every sim second over >= a few sim seconds, and every one planned
+    assert res["sim_seconds"] > 3
+    assert res["goals_sent"] >= 3
+    assert res["goals_planned"] == res["goals_sent"]
+    assert all(res["processes_alive_at_end"].values())
+    assert res["recorder_exit_code"] == 0
+    assert set(res["rss_kib_start"]) == {"recorder", "sim_arm", "controller", "planner"}
+    assert all(v > 10_000 for v in res["rss_kib_start"].values())  # KiB: real processes
+    assert isinstance(res["rss_ok"], bool)
+
+
+def test_bench_loop_json(tmp_path, ros_env):
+    out = tmp_path / "loop.json"
+    r = run_cli("bench", "loop", "--lockstep-seconds", "2", "--realtime-seconds", "3",
+                "--goals", "3", "--json", str(out), "--log-dir", str(tmp_path / "run"),
+                env=ros_env, timeout=420)
+    assert r.returncode == 0, r.stderr[-4000:]
+    assert "bench loop: lockstep" in r.stderr  # progress on stderr, JSON on stdout
+    res = json.loads(out.read_text())
+    assert res == _stdout_json(r.stdout)
+    assert res["lockstep_steps_per_s"] > 10  # the loop runs (machine-dependent figure)
+    assert abs(res["lockstep_realtime_factor"] * 1000 - res["lockstep_steps_per_s"]) < 1e-6 * \
+        res["lockstep_steps_per_s"] + 1  # 1 ms steps: steps/s = 1000 x real-time factor
+    assert 0.0 <= res["realtime_on_time_fraction"] <= 1.0
+    assert res["realtime_counts"]["ticks"] > 500
+    assert 0 < res["realtime_latency_median_s"] <= res["realtime_latency_p99_s"]
+    assert res["plan_goals_answered"] == 3
+    assert 0 < res["planner_reported_solve_median_s"] < res["plan_latency_median_s"] * 1.5 + 1
+    assert 0 < res["controller_tick_median_s"] <= res["controller_tick_p99_s"]
+    assert res["controller_tick_source"].startswith("controller diagnostics")
+    assert all(rc == 0 for rc in res["lockstep_exit_codes"].values()), res["lockstep_exit_codes"]
+    assert {"settings", "versions", "machine"} <= set(res)
