@@ -211,8 +211,6 @@ def test_recorder_kill9_bag_repairable(tmp_path, ros_env):
     assert r.returncode == 0 and "warning" not in r.stdout, r.stdout + r.stderr
 
 
-@pytest.mark.xfail(reason="the recorder sometimes exits 1 with a traceback on SIGINT/SIGTERM "
-                          "(shutdown race; docs/requests/reliability.md R5)", strict=False)
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_recorder_stop_gives_complete_bag(tmp_path, ros_env, sig):
     stack = _recording_stack(tmp_path)

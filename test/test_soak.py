@@ -17,8 +17,6 @@ def _stdout_json(text: str) -> dict:
     return json.loads(text[start:])
 
 
-@pytest.mark.xfail(reason="lockstep recording is lossy once the loop outruns the recorder: "
-                          "no flow control (docs/requests/reliability.md R6)", strict=False)
 def test_short_soak_zero_loss(tmp_path, ros_env):
     out = tmp_path / "soak.json"
     r = run_cli("bench", "soak", "--minutes", "0.5", "--warmup", "4", "--json", str(out),

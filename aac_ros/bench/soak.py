@@ -98,6 +98,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--flight", type=float, default=0.6, help="goal time of each goal, s")
     ap.add_argument("--warmup", type=float, default=5.0, help="wall seconds of warm-up")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--rate", type=float, default=500.0,
+                    help="lockstep ticks per wall second at most (sim_arm lockstep_max_rate; "
+                         "0 = unpaced). Nothing in lockstep waits for the recorder, so an "
+                         "unpaced loop can outrun it on a loaded machine (default 500)")
     ap.add_argument("--log-dir", default=None, help="node logs and the bag (default: temp dir)")
     ap.add_argument("--startup-timeout", type=float, default=180.0,
                     help="s to wait for the nodes (the planner compiles numba kernels once)")
@@ -117,7 +121,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     sim_env = env
     result: dict[str, Any] = {"benchmark": "soak", "settings": {
         "minutes": args.minutes, "goal_period_sim_s": args.goal_period, "flight_s": args.flight,
-        "warmup_s": args.warmup, "seed": args.seed, "dof": model.n, "bag": str(bag),
+        "warmup_s": args.warmup, "seed": args.seed, "lockstep_max_rate": args.rate,
+        "dof": model.n, "bag": str(bag),
         "log_dir": str(log_dir), "executor": os.environ.get("AAC_ROS_EXECUTOR", "node default"),
         "ros_domain_id": domain}}
     progress(f"bench soak: lockstep stack {', '.join(NODES)}; logs and bag in {log_dir}")
@@ -138,7 +143,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         procs["recorder"] = NodeProcess("recorder", {"use_sim_time": True, "bag_path": str(bag)},
                                         log_dir=log_dir, env=env)
-        procs["sim_arm"] = NodeProcess("sim_arm", {"mode": "lockstep"}, log_dir=log_dir,
+        procs["sim_arm"] = NodeProcess("sim_arm", {"mode": "lockstep",
+                                                   "lockstep_max_rate": float(args.rate)},
+                                       log_dir=log_dir,
                                        env=sim_env)
         procs["planner"] = NodeProcess("planner", {"use_sim_time": True}, log_dir=log_dir,
                                        env=env)

@@ -275,6 +275,11 @@ def main(args: Sequence[str] | None = None) -> int:
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError:
+        # a signal can invalidate the context while the executor is waiting
+        # ("context is not valid"): a normal shutdown; anything else is a real error
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.close()
