@@ -58,7 +58,7 @@ def test_colcon_build_installs_executables_and_ament_index(tmp_path):
     # the executable under lib/aac_ros; the installed code (not this checkout) must be used.
     env["AMENT_PREFIX_PATH"] = f"{prefix}{os.pathsep}{env.get('AMENT_PREFIX_PATH', '')}"
     env["PYTHONPATH"] = str(site)
-    probe = ("from ament_index_python.packages import get_package_prefix, get_executables\n"
+    probe = ("from ament_index_python.packages import get_package_prefix\n"
              "import os, aac_ros, aac_ros.paths\n"
              "print(get_package_prefix('aac_ros'))\n"
              "print(os.path.dirname(aac_ros.__file__))\n"
@@ -74,3 +74,8 @@ def test_colcon_build_installs_executables_and_ament_index(tmp_path):
     r = subprocess.run([str(prefix / "lib" / "aac_ros" / "aac-ros"), "--help"], cwd=tmp_path,
                        env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "run EXE" in r.stdout, r.stderr
+    # a node executable from lib/aac_ros runs the installed node (a missing bag: one-line error)
+    r = subprocess.run([str(prefix / "lib" / "aac_ros" / "replay"), "--ros-args", "-p",
+                        f"bag_path:={tmp_path / 'no_such_bag'}"], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "no_such_bag" in r.stderr and "Traceback" not in r.stderr, r.stderr
