@@ -329,7 +329,9 @@ def test_replay_byte_identical_and_rate(recording, tmp_path: Path, ros_env: dict
     assert clocks and clocks == sorted(clocks)
     replayed = [m.log_time_ns for m in recorded]
     assert min(replayed) <= clocks[0] and clocks[-1] <= max(replayed)
-    assert max(replayed) - clocks[-1] <= 10_000_000  # clock_frequency 100 Hz of bag time
+    # clock_frequency 100 Hz of bag time: the last clock is within a couple of periods of the
+    # last message (the capture may stop on its last joint state before a later clock arrives)
+    assert max(replayed) - clocks[-1] <= 25_000_000
     assert len(clocks) <= (max(replayed) - min(replayed)) / 10_000_000 + 2
 
 
