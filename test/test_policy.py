@@ -32,6 +32,7 @@ def test_policy_array_round_trip_is_exact_and_layout_matches_docs():
     assert arr[H + (k * n + j) * C + 0] == sol.w1[k, j]
     assert arr[H + (k * n + j) * C + 1 + 2 * n + 1] == sol.w2[k, j, 2 * n + 1]
     assert arr[H + (k * n + j) * C + 3 * n + 2] == pr.gate[k]
+    assert pol.header_size == H
     dims = Policy.layout_dims(n, T)
     assert dims[0] == ("step", T, T * n * C) and arr.size == H + dims[0][2]
 

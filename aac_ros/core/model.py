@@ -87,6 +87,11 @@ def _read_urdf(path: Path) -> tuple[str, list[str]]:
     return text, continuous
 
 
+def _damped_step(jac: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:
+    """Damped least-squares step ``J'(J J' + w I)⁻¹ e`` (m² damping ``w``)."""
+    return jac.T @ np.linalg.solve(jac @ jac.T + damping * np.eye(jac.shape[0]), err)
+
+
 class ArmModel:
     """An arm with ``n`` revolute joints, loaded from a URDF into Pinocchio.
 
@@ -354,7 +359,7 @@ class ArmModel:
                     break
                 last = min(last, err)
                 jac = self.hand_jacobian(q)
-                step = jac.T @ np.linalg.solve(jac @ jac.T + posture_weight * np.eye(3), e)
+                step = _damped_step(jac, e, posture_weight)
                 null = eye - np.linalg.pinv(jac, rcond=1e-6) @ jac
                 q = np.clip(q + step + 0.5 * null @ (q_p - q), self.position_lower,
                             self.position_upper)
@@ -367,8 +372,7 @@ class ArmModel:
                 best_q, best_err = q.copy(), err
             if err <= tol:
                 return q
-            jac = self.hand_jacobian(q)
-            q = np.clip(q + jac.T @ np.linalg.solve(jac @ jac.T + posture_weight * np.eye(3), e),
+            q = np.clip(q + _damped_step(self.hand_jacobian(q), e, posture_weight),
                         self.position_lower, self.position_upper)
         raise IKError(
             f"hand target ({target[0]:.4f}, {target[1]:.4f}, {target[2]:.4f}) m not reached: "

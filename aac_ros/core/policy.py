@@ -69,6 +69,11 @@ class Policy:
         return self.w1.shape[0]
 
     @property
+    def header_size(self) -> int:
+        """H, the number of header values before the per-step rows (``layout.data_offset``)."""
+        return HEADER_FIXED + self.n
+
+    @property
     def start_time(self) -> float:
         """Start time in seconds (float; use the integer fields for exact arithmetic)."""
         return self.start_sec + 1e-9 * self.start_nanosec
@@ -88,7 +93,11 @@ class Policy:
     @classmethod
     def from_solution(cls, solution, xi: np.ndarray, final_target: np.ndarray, plan_id: int,
                       start_ns: int) -> "Policy":
-        """Wrap an :class:`~aac_ros.core.riccati.AACSolution` (xi: (T, n) or (T+1, n))."""
+        """Wrap an :class:`~aac_ros.core.riccati.AACSolution`.
+
+        ``xi`` are the target angles in force per step, (T, n) or (T+1, n): for a
+        :func:`~aac_ros.core.riccati.reach_problem` they are ``problem.y[:, :, 0]``.
+        """
         T = solution.steps
         return cls(int(plan_id), int(start_ns // 1_000_000_000), int(start_ns % 1_000_000_000),
                    float(solution.dt), solution.w1, solution.w2, np.asarray(xi, float)[:T],

@@ -259,13 +259,17 @@ class Simulator:
 
     def _accel(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """θ̈ = ABA(q, v, τ + τ_stop − b v) with the held torque ``self._tau``."""
+        return pin.aba(self._pm, self._pd, q, v, self._generalised_force(q, v))
+
+    def _generalised_force(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """``τ + τ_stop(q, v) − b v`` in the preallocated buffer ``self._ext``."""
         ext = self._ext
         ext[:] = self._tau
         if self.joint_limit_stop:
             self._add_stop(q, v, ext)
         if self._has_friction:
             ext -= self.friction * v
-        return pin.aba(self._pm, self._pd, q, v, ext)
+        return ext
 
     # ------------------------------------------------------------------ stepping
     def step(self, tau) -> None:
@@ -378,13 +382,7 @@ class Simulator:
     def _stage_jacobian(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Jacobian (2n × 2n) of f(q, v) = (v, θ̈(q, v)) including stops and friction."""
         n = self.n
-        ext = self._ext
-        ext[:] = self._tau
-        if self.joint_limit_stop:
-            self._add_stop(q, v, ext)
-        if self._has_friction:
-            ext -= self.friction * v
-        pin.computeABADerivatives(self._pm, self._pd, q, v, ext)
+        pin.computeABADerivatives(self._pm, self._pd, q, v, self._generalised_force(q, v))
         da_dq = np.array(self._pd.ddq_dq)
         da_dv = np.array(self._pd.ddq_dv)
         minv = np.array(self._pd.Minv)

@@ -407,8 +407,8 @@ def _aac_policy(model: Any, move: Move, s: Settings, q_scale: float) -> tuple[An
     problem = riccati.reach_problem(move.q_end[None, :], [move.flight], dt=s.dt, window=s.window,
                                     weights=weights)
     solution = riccati.solve(problem)
-    xi = riccati.reach_schedule(move.q_end[None, :], np.array([move.flight]), s.window, s.dt).xi
-    policy = pol.Policy.from_solution(solution, xi, move.q_end, plan_id=1, start_ns=0)
+    policy = pol.Policy.from_solution(solution, problem.y[:, :, 0], move.q_end, plan_id=1,
+                                      start_ns=0)
     hold_K = riccati.hold_gains(s.dt, weights)
     return policy, hold_K
 

@@ -144,7 +144,7 @@ class Planner(Node):
 
     def _plan(self, goal, start_ns: int) -> None:
         from aac_ros.core.policy import Policy
-        from aac_ros.core.riccati import reach_problem, reach_schedule, solve
+        from aac_ros.core.riccati import reach_problem, solve
 
         t0 = time.perf_counter()
         x0 = np.concatenate([self._state.q, np.zeros(self.n), self._state.v])
@@ -152,11 +152,11 @@ class Planner(Node):
                                 weights=self.weights, noise_c=self.noise_c,
                                 discount=self.discount)
         solution = solve(problem)
-        xi = reach_schedule(goal.targets, goal.times, self.window, self.dt).xi
-        policy = Policy.from_solution(solution, xi, goal.final_target, self.plan_id, start_ns)
+        policy = Policy.from_solution(solution, problem.y[:, :, 0], goal.final_target,
+                                      self.plan_id, start_ns)
         data = policy.to_array()
         msg = Float64MultiArray()
-        msg.layout.data_offset = int(data.size - policy.steps * policy.n * (3 * policy.n + 3))
+        msg.layout.data_offset = policy.header_size
         msg.layout.dim = [MultiArrayDimension(label=lab, size=size, stride=stride)
                           for lab, size, stride in Policy.layout_dims(policy.n, policy.steps)]
         buf = array.array("d")
