@@ -104,8 +104,11 @@ def test_bag_holds_every_topic_and_one_state_and_command_per_step(recorded_reach
     first = int(np.argmax(has_cmd))
     assert stamps[first] < start_ns, "commands recorded only after the move started"
     assert has_cmd[first:-1].all(), "a recorded state without its recorded command"
-    in_range = np.isin(cmd_keys, keys[first:])
-    assert len(stamps) - first - 1 <= in_range.sum() <= len(stamps) - first
+    # one command per state message, except re-published states (lockstep re-sends a state
+    # while no controller answers it yet) that went unanswered
+    in_range = np.isin(cmd_keys, keys[first:]).sum()
+    distinct = len(np.unique(keys[first:]))
+    assert distinct - 1 <= in_range <= len(stamps) - first, (distinct, in_range, len(stamps))
     assert len(msgs["/clock"]) >= len(ticks) - 1
     # the arm reached the goal: the recorded states say so (end of the task window)
     js = msgs["/joint_states"]
