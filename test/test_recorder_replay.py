@@ -390,3 +390,68 @@ def test_replay_loop_until_sigint(recording, tmp_path: Path, ros_env: dict[str, 
             _stop(replay)
     got = [bytes.fromhex(h) for _, h in json.loads(out.read_text())["messages"]]
     assert got == recorded + recorded
+
+
+FLOOD = textwrap.dedent('''
+    """Publishes /flood as fast as it can until killed (the recorder is busy writing)."""
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64MultiArray
+
+    rclpy.init()
+    node = rclpy.create_node("test_flood")
+    pub = node.create_publisher(Float64MultiArray, "/flood",
+                                QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    msg = Float64MultiArray(data=[float(i) for i in range(32)])
+    print("ready", flush=True)
+    while rclpy.ok():
+        pub.publish(msg)
+''')
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_recorder_signal_mid_write_gives_readable_bag(sig: signal.Signals, tmp_path: Path,
+                                                      ros_env: dict[str, str],
+                                                      python: str) -> None:
+    """A signal that lands while a message is being written must not leave a torn record.
+
+    Regression: Python's default SIGINT handler raised ``KeyboardInterrupt`` inside the
+    recording callback, between the MCAP record's length placeholder and its completion, and
+    the bag's last chunk held a zero-length Message record that ``rosbags`` cannot read.
+    Several recorders are stopped while ``/flood`` keeps them busy writing.
+    """
+    script = tmp_path / "flood.py"
+    script.write_text(FLOOD)
+    pub = _start([python, str(script)], ros_env)
+    try:
+        _wait_line(pub, "ready")
+        for round_ in range(3):
+            bag = tmp_path / f"bag{round_}"
+            rec = _start(_recorder_cmd(python, bag, "topics:=['/flood']",
+                                       "diagnostics_period:=0.0"), ros_env)
+            try:
+                end = time.monotonic() + 30
+                while time.monotonic() < end and not _flood_recorded(bag):
+                    time.sleep(0.1)
+                time.sleep(0.3 + 0.1 * round_)
+                rec.send_signal(sig)
+                _, err = rec.communicate(timeout=30)
+            finally:
+                _stop(rec)
+            assert rec.returncode == 0, err
+            assert "Traceback" not in err
+            msgs = _rosbags(bag)  # every record complete
+            info = yaml.safe_load((bag / "metadata.yaml").read_text())
+            counts = {t["topic_metadata"]["name"]: t["message_count"]
+                      for t in info["rosbag2_bagfile_information"]["topics_with_message_count"]}
+            assert len(msgs["/flood"]) == counts["/flood"] > 0
+    finally:
+        _stop(pub)
+
+
+def _flood_recorded(bag: Path) -> bool:
+    """Whether the recorder has subscribed to /flood (the topic is in metadata.yaml)."""
+    try:
+        return "/flood" in (bag / "metadata.yaml").read_text()
+    except OSError:
+        return False

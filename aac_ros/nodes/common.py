@@ -372,11 +372,7 @@ def run_node(node_cls: Callable[[], Node], args: Sequence[str] | None = None,
     from aac_ros.paths import ensure_ament_prefix
 
     ensure_ament_prefix()
-    # rclpy's signal handler shuts the context down and then calls the previous Python handler;
-    # Python's default SIGINT handler would raise KeyboardInterrupt inside whatever callback is
-    # running (logged as FATAL by the EventsExecutor). A no-op handler keeps the stop clean.
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, _ignore_signal)
+    quiet_python_signal_handlers()
     try:
         rclpy.init(args=list(args) if args is not None else None)
     except Exception as exc:  # noqa: BLE001 - e.g. a params file rcl cannot parse
@@ -429,6 +425,19 @@ def run_node(node_cls: Callable[[], Node], args: Sequence[str] | None = None,
                 pass
         rclpy.try_shutdown()
     return code
+
+
+def quiet_python_signal_handlers() -> None:
+    """Make SIGINT/SIGTERM stop a node through rclpy only; call before ``rclpy.init``.
+
+    rclpy's signal handler shuts the context down (the executor then returns) and afterwards
+    calls the previous *Python* handler. Python's default SIGINT handler raises
+    ``KeyboardInterrupt`` at whatever bytecode is running: inside a callback, half-way through
+    writing a record (the recorder once left a torn MCAP Message record in its last chunk
+    that way), or in a ``__del__``. A no-op Python handler lets the running callback finish.
+    """
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _ignore_signal)
 
 
 def _ignore_signal(signum, frame) -> None:  # noqa: ARG001 - rclpy has already shut down

@@ -25,7 +25,8 @@ default, sim time (``/clock``) when ``use_sim_time`` is true (messages received 
 first ``/clock`` then get log time 0). Publish time = ``header.stamp`` for stamped types,
 else the log time.
 
-SIGINT/SIGTERM: rclpy's signal handlers shut the context down, the executor returns and
+SIGINT/SIGTERM: rclpy's signal handlers shut the context down, the executor returns (the
+callback being run finishes first: no ``KeyboardInterrupt`` half-way through a record) and
 ``main`` closes the bag (last chunk, MCAP summary, final ``metadata.yaml``). Per-topic counts
 are published on ``/diagnostics`` every ``diagnostics_period`` seconds.
 """
@@ -49,6 +50,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 from aac_ros.bag import schema
 from aac_ros.bag.writer import BagWriter
 from aac_ros.errors import UserError
+from aac_ros.nodes.common import quiet_python_signal_handlers
 from aac_ros.paths import config_path, ensure_ament_prefix
 
 NODE_NAME = "recorder"
@@ -260,6 +262,7 @@ def default_params_args(args: Sequence[str] | None, config_name: str) -> list[st
 def main(args: Sequence[str] | None = None) -> int:
     """Run the recorder until SIGINT/SIGTERM, then close the bag; returns the exit code."""
     ensure_ament_prefix()
+    quiet_python_signal_handlers()  # a signal must not tear the record being written
     rclpy.init(args=default_params_args(args, "recorder.yaml"))
     node: Recorder | None = None
     code = 0
