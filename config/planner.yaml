@@ -18,3 +18,4 @@ planner:
     policy_topic: /aac/policy
     plan_topic: /aac/plan
     diagnostics_rate: 1.0
+    delivery_timeout: 1.0     # s: wait for every reader to acknowledge the previous policy/plan

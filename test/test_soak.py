@@ -19,7 +19,9 @@ def _stdout_json(text: str) -> dict:
 
 def test_short_soak_zero_loss(tmp_path, ros_env):
     out = tmp_path / "soak.json"
+    png = tmp_path / "rss.png"
     r = run_cli("bench", "soak", "--minutes", "0.5", "--warmup", "4", "--json", str(out),
+                "--rss-period", "2", "--plot", str(png),
                 "--log-dir", str(tmp_path / "run"), env=ros_env, timeout=420)
     assert r.returncode == 0, r.stderr[-4000:]
     assert "Traceback" not in r.stderr
@@ -40,6 +42,14 @@ def test_short_soak_zero_loss(tmp_path, ros_env):
     assert set(res["rss_kib_start"]) == {"recorder", "sim_arm", "controller", "planner"}
     assert all(v > 10_000 for v in res["rss_kib_start"].values())  # KiB: real processes
     assert isinstance(res["rss_ok"], bool)
+    assert res["missing_plan_ids"] == []
+    # RSS sampled through the run (every 2 s of a 30 s window), start/end are medians of it
+    for name, pts in res["rss_kib_series"].items():
+        assert len(pts) >= 10, (name, pts)
+        kib = sorted(p[1] for p in pts)
+        assert kib[0] <= res["rss_kib_start"][name] <= kib[-1]
+        assert kib[0] <= res["rss_kib_end"][name] <= kib[-1]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_bench_loop_json(tmp_path, ros_env):

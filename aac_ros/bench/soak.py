@@ -3,7 +3,10 @@
 sim_arm (lockstep) + controller + planner + recorder in separate processes, a probe node in
 this process sending a valid goal every ``--goal-period`` seconds of **sim** time. After a
 warm-up (``--warmup`` wall seconds and at least two planned goals) the resident set size of every
-node process is read from ``/proc/<pid>/status`` (``VmRSS``); again at the end.
+node process is read from ``/proc/<pid>/status`` (``VmRSS``) every ``--rss-period`` seconds;
+start and end RSS are the medians of the samples in the first and last ``--rss-window``
+seconds, growth = end / start − 1 (also reported: the least-squares slope in KiB/min and the
+whole series; ``--plot`` draws it).
 
 Message accounting over the measured window (from the first sim tick after warm-up, ``k0``, to
 the last tick the sim published, ``k1``; the controller is stopped first so the loop halts):
@@ -102,12 +105,20 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="lockstep ticks per wall second at most (sim_arm lockstep_max_rate; "
                          "0 = unpaced). Nothing in lockstep waits for the recorder, so an "
                          "unpaced loop can outrun it on a loaded machine (default 500)")
+    ap.add_argument("--rss-period", type=float, default=5.0,
+                    help="wall seconds between RSS samples of the node processes")
+    ap.add_argument("--rss-window", type=float, default=30.0,
+                    help="start/end RSS = median of the samples in the first/last this many "
+                         "seconds (at most a quarter of the run)")
+    ap.add_argument("--plot", metavar="PNG", help="also plot RSS over time to this file")
     ap.add_argument("--log-dir", default=None, help="node logs and the bag (default: temp dir)")
     ap.add_argument("--startup-timeout", type=float, default=180.0,
                     help="s to wait for the nodes (the planner compiles numba kernels once)")
     args = ap.parse_args(list(argv) if argv is not None else None)
     if not args.minutes > 0 or not args.goal_period > 0 or not args.flight > 0:
         raise UserError("--minutes, --goal-period and --flight must be > 0")
+    if not args.rss_period > 0 or not args.rss_window > 0:
+        raise UserError("--rss-period and --rss-window must be > 0")
     from aac_ros.core.model import ArmModel
 
     model = ArmModel.default()
@@ -175,17 +186,30 @@ def main(argv: Sequence[str] | None = None) -> int:
         warm_wall = time.perf_counter()
         k0 = probe.stamp_ns() // dt_ns + 1
         n_sent_warm = len(sent)
-        rss_start = {n: p.rss_kib() for n, p in procs.items()}
-        progress(f"bench soak: RSS at start (KiB) {rss_start}; running {args.minutes:g} min")
+        series: dict[str, list[tuple[float, int]]] = {n: [] for n in procs}
+
+        def sample_rss() -> None:
+            t = time.perf_counter() - warm_wall
+            for n, p in procs.items():
+                kib = p.rss_kib()
+                if kib is not None:
+                    series[n].append((round(t, 2), kib))
+
+        sample_rss()
+        progress(f"bench soak: RSS at start (KiB) {({n: v[-1][1] for n, v in series.items() if v})}"
+                 f"; running {args.minutes:g} min")
         end = time.perf_counter() + 60.0 * args.minutes
-        last_report = time.perf_counter()
+        last_report = last_sample = time.perf_counter()
         while time.perf_counter() < end:
-            run_until(min(end, time.perf_counter() + 10.0))
+            run_until(min(end, time.perf_counter() + min(10.0, args.rss_period)))
+            if time.perf_counter() - last_sample >= args.rss_period:
+                last_sample = time.perf_counter()
+                sample_rss()
             if time.perf_counter() - last_report >= 10.0:
                 last_report = time.perf_counter()
                 progress(f"bench soak: sim t={probe.stamp_ns() / 1e9:.1f} s, goals {len(sent)}, "
                          f"plans {len(probe.policies)}, {(end - time.perf_counter()) / 60:.1f} min left")
-        rss_end = {n: p.rss_kib() for n, p in procs.items()}
+        sample_rss()
         # let the last goals' policies arrive, then halt the loop: stop the controller
         probe.wait_for(lambda: len(probe.policies) >= len(sent), 10.0)
         time.sleep(0.5)
@@ -217,6 +241,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "/aac/policy": {"published": len(plans_after),
                         "recorded": sum(p in plan_set for p in plans_after)},
     }
+    window_s = min(args.rss_window, 15.0 * args.minutes)  # at most a quarter of the run
+    rss_start, rss_end, slope = _rss_summary(series, window_s)
     growth = {n: (rss_end[n] / rss_start[n] - 1.0) if rss_start.get(n) and rss_end.get(n)
               else None for n in procs}
     result.update({
@@ -228,6 +254,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "bag_totals": got["totals"],
         "rss_kib_start": rss_start, "rss_kib_end": rss_end,
         "rss_growth_fraction": growth,
+        "rss_slope_kib_per_min": slope,
+        "rss_window_s": window_s,
+        "rss_kib_series": {n: [list(x) for x in v] for n, v in series.items()},
+        "missing_plan_ids": sorted(set(plans_after) - plan_set),
         "processes_alive_at_end": alive,
         "recorder_exit_code": rec_rc,
         "zero_loss": all(t["published"] == t["recorded"] for t in topics.values()),
@@ -237,4 +267,57 @@ def main(argv: Sequence[str] | None = None) -> int:
     progress(f"bench soak: zero_loss={result['zero_loss']} rss_ok={result['rss_ok']} "
              f"goals planned {len(plans_after)}/{len(goals_after)}")
     write_json(result, args.json)
+    if args.plot:
+        _plot_rss(series, args.plot, growth)
+        progress(f"bench soak: RSS plot {args.plot}")
     return 0
+
+
+def _rss_summary(series: dict[str, list[tuple[float, int]]], window_s: float
+                 ) -> tuple[dict[str, int | None], dict[str, int | None], dict[str, float | None]]:
+    """Start/end RSS (KiB) = median of the samples in the first/last ``window_s`` seconds.
+
+    One reading is noisy: a process that handles 1.7 MB messages is ±2 % off its trend
+    depending on whether such a buffer happens to be live, so the growth compares medians.
+    Also the least-squares slope (KiB per minute) over the whole measured window.
+    """
+    start: dict[str, int | None] = {}
+    end: dict[str, int | None] = {}
+    slope: dict[str, float | None] = {}
+    for name, pts in series.items():
+        if not pts:
+            start[name] = end[name] = slope[name] = None
+            continue
+        t = np.array([p[0] for p in pts], float)
+        kib = np.array([p[1] for p in pts], float)
+        first = kib[t <= t[0] + window_s]
+        last = kib[t >= t[-1] - window_s]
+        start[name], end[name] = int(np.median(first)), int(np.median(last))
+        slope[name] = (float(np.polyfit(t / 60.0, kib, 1)[0]) if len(pts) >= 3
+                       and t[-1] > t[0] else None)
+    return start, end, slope
+
+
+def _plot_rss(series: dict[str, list[tuple[float, int]]], path: str,
+              growth: dict[str, float | None]) -> None:
+    """RSS of every node process over the measured window, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, pts in series.items():
+        if pts:
+            g = growth.get(name)
+            label = f"{name} ({100 * g:+.1f} %)" if g is not None else name
+            ax.plot([p[0] / 60 for p in pts], [p[1] / 1024 for p in pts], label=label)
+    ax.set_xlabel("time after warm-up (min)")
+    ax.set_ylabel("RSS (MiB)")
+    ax.set_title("aac-ros bench soak: resident memory per node process")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -30,6 +30,7 @@ import time
 
 import numpy as np
 from builtin_interfaces.msg import Duration
+from rclpy.duration import Duration as RclpyDuration
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
@@ -83,6 +84,10 @@ class Planner(Node):
         plan_topic = declare(self, "plan_topic", "/aac/plan", "published expected trajectory",
                              check=topic_name)
         diag_rate = declare(self, "diagnostics_rate", 1.0, "diagnostics rate, Hz", check=positive)
+        self.delivery_timeout = declare(
+            self, "delivery_timeout", 1.0, "before a new policy/plan replaces the latched one, "
+            "wait up to this long (s, wall) until every reader has acknowledged the previous "
+            "one; 0 = do not wait", check=non_negative)
 
         from aac_ros.core.riccati import ReachWeights, warm_up
 
@@ -101,6 +106,7 @@ class Planner(Node):
         self.rejected = 0
         self.last_solve_ms = float("nan")
         self.last_result = ""
+        self.undelivered = 0  # previous policy/plan not acknowledged within delivery_timeout
 
         warm = warm_up()
         self.get_logger().info(f"numba warm-up {warm:.2f} s")
@@ -162,6 +168,7 @@ class Planner(Node):
         buf = array.array("d")
         buf.frombytes(data.tobytes())
         msg.data = buf
+        self._wait_delivered(self._policy_pub)
         self._policy_pub.publish(msg)
         self.last_solve_ms = (time.perf_counter() - t0) * 1e3
         self.accepted += 1
@@ -173,7 +180,28 @@ class Planner(Node):
             "solve_ms": self.last_solve_ms})])
         self.get_logger().info(f"goal {goal.goal_id!r} accepted: plan {self.plan_id}, "
                                f"{policy.steps} steps, solved in {self.last_solve_ms:.1f} ms")
-        self._plan_pub.publish(self._plan_message(solution, x0, goal.goal_id, start_ns))
+        plan_msg = self._plan_message(solution, x0, goal.goal_id, start_ns)
+        self._wait_delivered(self._plan_pub)
+        self._plan_pub.publish(plan_msg)
+
+    def _wait_delivered(self, publisher) -> None:
+        """Wait (≤ ``delivery_timeout``) until every reader acknowledged the latched sample.
+
+        The policy and plan writers keep one sample (KEEP_LAST 1, transient-local: a late
+        controller gets only the active plan). Publishing the next sample drops the previous
+        one even if a reader has not received all its fragments yet, so a busy reader (the
+        recorder, with 1.7 MB policies) lost a plan now and then (2 of 311 in a 10-minute
+        soak; 14 of 600 in a 60 s stress at 10 plans/s, 0 with this wait, longest wait 90 ms).
+        Usually the previous sample was acknowledged long ago and this returns at once.
+        """
+        if self.delivery_timeout <= 0:
+            return
+        if not publisher.wait_for_all_acked(
+                RclpyDuration(nanoseconds=int(self.delivery_timeout * 1e9))):
+            self.undelivered += 1
+            self.get_logger().warning(
+                f"{publisher.topic_name}: the previous message was not acknowledged by every "
+                f"reader within {self.delivery_timeout:g} s; replacing it anyway")
 
     def _plan_message(self, solution, x0: np.ndarray, goal_id: str, start_ns: int
                       ) -> JointTrajectory:
@@ -202,7 +230,8 @@ class Planner(Node):
     def _publish_diagnostics(self) -> None:
         self.diag.publish(OK, "ready" if self._state.stamp_ns >= 0 else "waiting for joint states", {
             "accepted": self.accepted, "rejected": self.rejected, "plan_id": self.plan_id,
-            "last_solve_ms": self.last_solve_ms, "last_result": self.last_result})
+            "last_solve_ms": self.last_solve_ms, "last_result": self.last_result,
+            "undelivered": self.undelivered})
 
 
 def main(args: list[str] | None = None) -> int:

@@ -50,7 +50,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 from aac_ros.bag import schema
 from aac_ros.bag.writer import BagWriter
 from aac_ros.errors import UserError
-from aac_ros.nodes.common import quiet_python_signal_handlers
+from aac_ros.nodes.common import make_executor, quiet_python_signal_handlers
 from aac_ros.paths import config_path, ensure_ament_prefix
 
 NODE_NAME = "recorder"
@@ -259,20 +259,48 @@ def default_params_args(args: Sequence[str] | None, config_name: str) -> list[st
     return argv[:1] + extra + argv[1:] if argv else extra
 
 
+def bound_heap_growth(threshold: int = 128 * 1024) -> bool:
+    """Ask glibc to serve allocations ≥ ``threshold`` bytes by ``mmap`` and to trim eagerly.
+
+    The recorder handles large short-lived buffers (1.7 MB policy messages, 1 MB chunks).
+    glibc's default *dynamic* mmap threshold rises to the largest buffer freed, after which
+    such buffers come from the heap, which fragments: the recorder's RSS crept up by 9.5 % in
+    a 10-minute soak, and by 2.2 MB in 80 s of a 5 policies/s stress, against no trend with a
+    fixed threshold (``mallopt(M_MMAP_THRESHOLD)`` also switches the dynamic rule off).
+    Returns False where there is no glibc ``mallopt`` (nothing changed).
+    """
+    import ctypes
+
+    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return bool(mallopt(m_mmap_threshold, threshold)) and bool(
+        mallopt(m_trim_threshold, threshold))
+
+
 def main(args: Sequence[str] | None = None) -> int:
     """Run the recorder until SIGINT/SIGTERM, then close the bag; returns the exit code."""
     ensure_ament_prefix()
+    bound_heap_growth()
     quiet_python_signal_handlers()  # a signal must not tear the record being written
     rclpy.init(args=default_params_args(args, "recorder.yaml"))
     node: Recorder | None = None
     code = 0
     try:
         node = Recorder()
-        # rclpy.experimental.EventsExecutor (rclpy 7.1.6 wheel) neither fires timers nor
-        # returns on SIGINT here, so the default single-threaded executor is used.
-        executor = SingleThreadedExecutor()
+        # rclpy.experimental.EventsExecutor: a fraction of the default executor's cost per
+        # message. Its spin() neither fires timers nor returns on SIGINT here (rclpy 7.1.6
+        # wheel), so it is driven by spin_once, as aac_ros.nodes.common.run_node does.
+        executor = make_executor(prefer_events=True)
         executor.add_node(node)
-        executor.spin()
+        if isinstance(executor, SingleThreadedExecutor):
+            executor.spin()
+        else:
+            while rclpy.ok():
+                executor.spin_once(timeout_sec=0.1)
     except UserError as exc:
         print(f"{NODE_NAME}: error: {exc}", file=sys.stderr)
         code = 2
