@@ -20,6 +20,7 @@ NODES = ("planner", "controller", "sim_arm", "recorder", "replay", "send_goal")
 COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("aac_ros.stack:up_main", "start sim, controller, planner and recorder; Ctrl-C stops all"),
     "demo": ("aac_ros.stack:demo_main", "up + a goal sequence + a bag + a summary, then exit"),
+    "compose": ("aac_ros.compose:main", "run several nodes in one process (composition)"),
     "plan": ("aac_ros.tools:plan_main", "solve one goal YAML offline and write policy.npz"),
     "bench plan": ("aac_ros.bench.plan:main", "benchmark the AAC sweep (JSON)"),
     "bench loop": ("aac_ros.bench.loop:main", "benchmark the node loop: lockstep, real time (JSON)"),

@@ -115,6 +115,8 @@ def test_urdf_missing_file(tmp_path, ros_env):
 @pytest.mark.parametrize("exe, key, value", [
     ("sim_arm", "dt", "fast"),
     ("sim_arm", "mode", 3),
+    ("sim_arm", "realtime_priority", 150),
+    ("controller", "realtime_priority", "high"),
     pytest.param("controller", "state_timeout", "soon", marks=pytest.mark.skipif(
         not have_node("controller"), reason="controller not written yet")),
     # rclpy's own use_sim_time (declared inside Node.__init__): docs/requests/reliability.md R3

@@ -213,6 +213,12 @@ def test_params_file_with_wrong_type_is_one_line_error(ros_env, python, tmp_path
     assert r.returncode == 2 and len(err) == 1 and "use_sim_time" in err[0], r.stderr
 
 
+def _fifo_permitted(python: str) -> bool:
+    """Whether a process here may switch itself to SCHED_FIFO."""
+    code = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"
+    return subprocess.run([python, "-c", code], capture_output=True).returncode == 0
+
+
 def test_realtime_loop_runs_and_counts(ros_env, python):
     procs = []
     ctx = rclpy.Context()
@@ -223,7 +229,9 @@ def test_realtime_loop_runs_and_counts(ros_env, python):
     ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     try:
-        procs.append(subprocess.Popen(node_command("sim_arm", ["-p", "mode:=realtime"], python),
+        procs.append(subprocess.Popen(node_command("sim_arm", ["-p", "mode:=realtime",
+                                                               "-p", "realtime_priority:=20"],
+                                                   python),
                                       env=ros_env, stdout=subprocess.DEVNULL,
                                       stderr=subprocess.DEVNULL))
         procs.append(subprocess.Popen(node_command("controller", [], python), env=ros_env,
@@ -243,9 +251,12 @@ def test_realtime_loop_runs_and_counts(ros_env, python):
         missing, late = int(v["missing_commands"]), int(v["late_commands"])
         assert 0 <= missing <= ticks and 0 <= late <= missing + 1, v
         print("realtime sim diagnostics:", v)
+        # SCHED_FIFO where this machine permits it (root / CAP_SYS_NICE), else a warning and 0
+        assert int(v["realtime_priority"]) == (20 if _fifo_permitted(python) else 0), v
         c = {kv.key: kv.value for kv in ctl.values}
         assert int(c["ticks"]) > 100 and c["state"] in ("holding", "tracking"), c
-        assert float(c["compute_median_us"]) > 0
+        assert 0 < float(c["compute_median_us"]) <= float(c["callback_median_us"]), c
+        assert int(c["realtime_priority"]) == 0, c  # not asked for
         # watchdog: stop the simulator -> the controller reports the fault (state_timeout 0.5 s)
         _stop(procs[:1])
         end = time.monotonic() + 5.0
@@ -349,3 +360,74 @@ def test_demo_summary_matches_direct_sums():
     assert r.energy == pytest.approx(np.sum(tau[move] ** 2) * dt)
     g = np.array([model.gravity_torque(x) for x in q[move]])
     assert r.energy_no_gravity == pytest.approx(np.sum((tau[move] - g) ** 2) * dt)
+
+
+def test_composed_stack_reaches_goal_and_records(ros_env, python, tmp_path):
+    """sim_arm + controller + planner + recorder composed in ONE process (`aac-ros compose`).
+
+    Lockstep with sim time, a reach to within 1 mrad in the task window, then SIGINT: the
+    recorder (same process) closes a bag that ``rosbags`` reads, with one command per state.
+    """
+    from rosbags.highlevel import AnyReader
+
+    bag = tmp_path / "bag"
+    proc = subprocess.Popen(
+        [python, "-m", "aac_ros.cli", "compose", "sim_arm", "controller", "planner", "recorder",
+         "--sim-time", "--set", f"recorder.bag_path={bag}",
+         "--set", "sim_arm.lockstep_max_rate=1000.0"],
+        env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        start_new_session=True)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("test_compose", context=ctx, parameter_overrides=[
+        rclpy.parameter.Parameter("use_sim_time", rclpy.parameter.Parameter.Type.BOOL, True)])
+    states = StateLog()
+    try:
+        client = GoalClient(node, on_state=states)
+        assert client.wait_until(lambda: proc.poll() is not None or (
+            client.planner_ready() and client.state_ns >= 0
+            and node.get_clock().now().nanoseconds > 0), 120.0), "composed stack not up"
+        assert proc.poll() is None
+        names = set(node.get_node_names())
+        assert {"sim_arm", "controller", "planner", "recorder"} <= names, names
+        target = Q0.copy()
+        target[[0, 3]] = [0.6, 1.0]
+        start_ns = node.get_clock().now().nanoseconds + 300_000_000
+        ack = client.send("composed-1", JOINTS, [target], [0.7], start_ns, timeout=20.0)
+        assert ack is not None and ack.accepted, ack
+        t_window = start_ns + 700_000_000
+        _wait_robot_time(client, t_window + 320_000_000)
+        q = states.between(t_window + 250_000_000, t_window + 300_000_000)
+        assert len(q) > 40
+        err = np.abs(q - target).max()
+        assert err < MRAD, f"composed stack: {err * 1e3:.3f} mrad at the end of the window"
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            out, _ = proc.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, _ = proc.communicate()
+    assert proc.returncode == 0, out[-3000:]
+    assert "Traceback" not in out
+    counts: dict[str, int] = {}
+    with AnyReader([bag]) as reader:
+        for conn, _t, _raw in reader.messages():
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+    assert counts.get("/aac/policy") == 1 and counts.get("/aac/goal") == 1, counts
+    # lockstep: one command per state; the last state may be unanswered when SIGINT lands
+    assert 0 <= counts["/joint_states"] - counts["/effort_controller/commands"] <= 1, counts
+
+
+def test_compose_bad_arguments_one_line_error(ros_env, python):
+    for args, needle in ((["sim_arm", "replay"], "cannot compose"),
+                         (["sim_arm", "sim_arm"], "each node once"),
+                         (["sim_arm", "--set", "planner.dt=1"], "not one of the composed"),
+                         (["sim_arm", "--set", "nonsense"], "NODE.PARAM=VALUE")):
+        r = subprocess.run([python, "-m", "aac_ros.cli", "compose", *args], env=ros_env,
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2, (args, r.stderr)
+        assert needle in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)

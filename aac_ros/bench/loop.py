@@ -19,8 +19,14 @@ Phases (progress on stderr, JSON on stdout and in ``--json FILE``):
    of two DDS deliveries to the probe, measured in a third process (so an upper-bound-ish
    estimate on a loaded machine).
 
-``controller_tick_*``: the controller's compute time per tick from its diagnostics when it
-reports one (``controller_tick_source = "controller diagnostics"``), otherwise the core
+Real time runs twice when ``--realtime-priority`` > 0: first with normal scheduling
+(``realtime_baseline_normal_scheduling``), then with sim_arm and controller at that SCHED_FIFO
+priority (the top-level ``realtime_*`` keys; ``realtime_priority`` = what the nodes applied).
+
+``controller_tick_*``: the controller's compute time per tick — state message in hand to the
+command ready: read the state, the policy law, the torque map — from its diagnostics when it
+reports one (``controller_tick_source = "controller diagnostics"``; ``controller_callback_*``
+is the same tick including the DDS publish of the command), otherwise the core
 ``PolicyTracker.acceleration`` + ``TorqueMap`` timed in this process over a tracked plan
 (``controller_tick_source = "in-process core timing (fallback)"``).
 
@@ -660,6 +666,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="wall seconds of lockstep measurement")
     ap.add_argument("--realtime-seconds", type=float, default=30.0,
                     help="wall seconds of the 1 kHz real-time run (0 = skip)")
+    ap.add_argument("--realtime-priority", type=int, default=50,
+                    help="SCHED_FIFO priority of sim_arm and controller in the real-time run "
+                         "(their realtime_priority parameter, as ros2_control's "
+                         "thread_priority); the same run with normal scheduling is measured "
+                         "first as the baseline; 0 = only normal scheduling")
     ap.add_argument("--goals", type=int, default=20, help="goals for the planner latency")
     ap.add_argument("--flight", type=float, default=1.0, help="goal time of each goal, s")
     ap.add_argument("--seed", type=int, default=0)
@@ -667,10 +678,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--startup-timeout", type=float, default=180.0,
                     help="s to wait for the nodes (the planner compiles numba kernels once)")
     args = ap.parse_args(list(argv) if argv is not None else None)
-    if args.lockstep_seconds <= 0 or args.realtime_seconds < 0 or args.goals < 1:
+    if (args.lockstep_seconds <= 0 or args.realtime_seconds < 0 or args.goals < 1
+            or not 0 <= args.realtime_priority <= 99):
         from aac_ros.errors import UserError
 
-        raise UserError("--lockstep-seconds must be > 0, --realtime-seconds >= 0, --goals >= 1")
+        raise UserError("--lockstep-seconds must be > 0, --realtime-seconds >= 0, --goals >= 1, "
+                        "--realtime-priority 0-99")
     domain = isolate_domain()
     log_dir = Path(args.log_dir or tempfile.mkdtemp(prefix="aac_ros_bench_loop_"))
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -681,6 +694,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     result: dict[str, Any] = {"benchmark": "loop", "settings": {
         "lockstep_seconds": args.lockstep_seconds, "realtime_seconds": args.realtime_seconds,
         "goals": args.goals, "flight_s": args.flight, "seed": args.seed, "dof": model.n,
+        "realtime_priority": args.realtime_priority,
         "dt_s": 1e-3, "executor": os.environ.get("AAC_ROS_EXECUTOR", "node default"),
         "ros_domain_id": domain}}
     result["sources"] = {
@@ -754,46 +768,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     # ---- phase 3: real time --------------------------------------------------------------
     if args.realtime_seconds > 0:
-        progress(f"bench loop: real time 1 kHz for {args.realtime_seconds:g} s (sim_arm + controller)")
-        probe = Probe("aac_bench_probe_rt", joint_states=True, commands=True, policies=False,
-                      latency=True)
-        procs = []
-        try:
-            procs.append(NodeProcess("sim_arm", {"mode": "realtime"}, log_dir=log_dir,
-                                     env=sim_env, label="sim_arm.realtime"))
-            procs.append(NodeProcess("controller", {"use_sim_time": False}, log_dir=log_dir,
-                                     env=env, label="controller.realtime"))
-            first = _wait_diag(probe, "sim_arm", args.startup_timeout, since=time.perf_counter(),
-                               pred=lambda st: _sim_ticks(st) > 0)
-            if first is None:
-                raise RuntimeError("real-time sim_arm reports no ticks")
-            # warm-up: skip the first second of commands
-            first = _wait_diag(probe, "sim_arm", 10.0, since=first.wall + 1.0)
-            with probe.lock:
-                probe.latencies.clear()
-            last = _wait_diag(probe, "sim_arm", args.realtime_seconds + 10.0,
-                              since=first.wall + args.realtime_seconds)
-            with probe.lock:
-                lats = list(probe.latencies)
-            ctrl = probe.latest_status("controller")
-        finally:
-            stop_all(reversed(procs))
-            probe.close()
-        d = {k: (_status_number(last, k) or 0.0) - (_status_number(first, k) or 0.0)
-             for k in ("ticks", "missing_commands", "late_commands", "overruns",
-                       "safe_action_ticks")}
-        wall = last.wall - first.wall
-        ticks = max(d["ticks"], 1.0)
-        result["realtime_on_time_fraction"] = 1.0 - d["missing_commands"] / ticks
-        result["realtime_tick_rate_hz"] = d["ticks"] / wall
-        result["realtime_counts"] = {**d, "wall_s": wall}
-        result["realtime_latency_median_s"] = percentile(lats, 50)
-        result["realtime_latency_p99_s"] = percentile(lats, 99)
-        result["realtime_latency_samples"] = len(lats)
-        result["realtime_latency_source"] = "probe subscriber (state receipt -> matching command receipt)"
-        result["controller_diagnostics_realtime"] = ctrl.values if ctrl else None
-        progress(f"bench loop: real time on-time {result['realtime_on_time_fraction']:.4f}, "
-                 f"latency median {result['realtime_latency_median_s'] * 1e3:.3f} ms")
+        runs = [0] + ([args.realtime_priority] if args.realtime_priority > 0 else [])
+        for prio in runs:
+            rt = _realtime_phase(args, log_dir, env, prio)
+            if prio == runs[-1]:
+                result.update(rt)
+            else:
+                result["realtime_baseline_normal_scheduling"] = {
+                    k: v for k, v in rt.items() if not k.startswith("controller_diag")}
 
     # ---- controller compute per tick -----------------------------------------------------
     diag = result.get("controller_diagnostics_realtime") or result.get(
@@ -805,6 +787,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         result["controller_tick_median_s"] = _seconds(*med)
         result["controller_tick_p99_s"] = _seconds(*p99)
         result["controller_tick_source"] = f"controller diagnostics ({med[0]}, {p99[0]})"
+        cb_med = _find_value(st, ("callback", "median"))
+        cb_p99 = _find_value(st, ("callback", "p99"))
+        if cb_med and cb_p99:  # the same tick including the DDS publish of the command
+            result["controller_callback_median_s"] = _seconds(*cb_med)
+            result["controller_callback_p99_s"] = _seconds(*cb_p99)
     else:
         progress("bench loop: controller reports no compute time; timing the core in-process")
         ct = core_tick_timing(seed=args.seed)
@@ -815,3 +802,64 @@ def main(argv: Sequence[str] | None = None) -> int:
     result["versions"] = versions(("rosbags",))
     write_json(result, args.json)
     return 0
+
+
+def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
+                    priority: int) -> dict[str, Any]:
+    """sim_arm (realtime, 1 kHz) + controller for ``--realtime-seconds``; the real-time keys.
+
+    ``priority`` > 0 runs both nodes with ``realtime_priority`` (SCHED_FIFO for all their
+    threads); 0 = normal scheduling.
+    """
+    from aac_ros.bench.common import progress
+
+    what = f"SCHED_FIFO {priority}" if priority else "normal scheduling"
+    progress(f"bench loop: real time 1 kHz for {args.realtime_seconds:g} s (sim_arm + "
+             f"controller, {what})")
+    probe = Probe("aac_bench_probe_rt", joint_states=True, commands=True, policies=False,
+                  latency=True)
+    procs = []
+    tag = f"realtime.prio{priority}"
+    try:
+        procs.append(NodeProcess("sim_arm", {"mode": "realtime", "realtime_priority": priority},
+                                 log_dir=log_dir, env=env, label=f"sim_arm.{tag}"))
+        procs.append(NodeProcess("controller", {"use_sim_time": False,
+                                                "realtime_priority": priority},
+                                 log_dir=log_dir, env=env, label=f"controller.{tag}"))
+        first = _wait_diag(probe, "sim_arm", args.startup_timeout, since=time.perf_counter(),
+                           pred=lambda st: _sim_ticks(st) > 0)
+        if first is None:
+            raise RuntimeError("real-time sim_arm reports no ticks")
+        # warm-up: skip the first second of commands
+        first = _wait_diag(probe, "sim_arm", 10.0, since=first.wall + 1.0)
+        with probe.lock:
+            probe.latencies.clear()
+        last = _wait_diag(probe, "sim_arm", args.realtime_seconds + 10.0,
+                          since=first.wall + args.realtime_seconds)
+        with probe.lock:
+            lats = list(probe.latencies)
+        ctrl = probe.latest_status("controller")
+    finally:
+        stop_all(reversed(procs))
+        probe.close()
+    d = {k: (_status_number(last, k) or 0.0) - (_status_number(first, k) or 0.0)
+         for k in ("ticks", "missing_commands", "late_commands", "overruns",
+                   "safe_action_ticks")}
+    wall = last.wall - first.wall
+    ticks = max(d["ticks"], 1.0)
+    applied = _status_number(last, "realtime_priority")
+    out: dict[str, Any] = {
+        "realtime_priority": int(applied) if applied is not None else 0,
+        "realtime_on_time_fraction": 1.0 - d["missing_commands"] / ticks,
+        "realtime_tick_rate_hz": d["ticks"] / wall,
+        "realtime_counts": {**d, "wall_s": wall},
+        "realtime_latency_median_s": percentile(lats, 50),
+        "realtime_latency_p99_s": percentile(lats, 99),
+        "realtime_latency_samples": len(lats),
+        "realtime_latency_source": "probe subscriber (state receipt -> matching command receipt)",
+        "controller_diagnostics_realtime": ctrl.values if ctrl else None,
+    }
+    progress(f"bench loop: real time ({what}) on-time {out['realtime_on_time_fraction']:.4f}, "
+             f"{out['realtime_tick_rate_hz']:.0f} ticks/s, latency median "
+             f"{out['realtime_latency_median_s'] * 1e3:.3f} ms")
+    return out

@@ -310,10 +310,13 @@ def _plot_rss(series: dict[str, list[tuple[float, int]]], path: str,
     for name, pts in series.items():
         if pts:
             g = growth.get(name)
-            label = f"{name} ({100 * g:+.1f} %)" if g is not None else name
-            ax.plot([p[0] / 60 for p in pts], [p[1] / 1024 for p in pts], label=label)
+            label = (f"{name} ({pts[0][1] / 1024:.0f} MiB at start, {100 * g:+.1f} %)"
+                     if g is not None else name)
+            ax.plot([p[0] / 60 for p in pts], [100.0 * (p[1] / pts[0][1] - 1.0) for p in pts],
+                    label=label)
+    ax.axhline(5.0, color="k", ls="--", lw=0.8, label="target: +5 %")
     ax.set_xlabel("time after warm-up (min)")
-    ax.set_ylabel("RSS (MiB)")
+    ax.set_ylabel("RSS change from the first sample (%)")
     ax.set_title("aac-ros bench soak: resident memory per node process")
     ax.legend()
     ax.grid(alpha=0.3)

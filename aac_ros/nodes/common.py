@@ -336,6 +336,102 @@ def topic_name(v: Any) -> str | None:
     return None if isinstance(v, str) and v.strip() else "must be a non-empty topic name"
 
 
+class LatestMessage:
+    """The newest message of a topic, taken when asked for, with no callback per message.
+
+    A node that needs only the *latest* sample of a 1 kHz topic (the planner: the joint state
+    when a goal arrives) would otherwise run an executor callback a thousand times a second
+    on a machine whose cores the control loop needs. The subscription (keep-last 1) belongs
+    to a helper node that no executor spins, so DDS keeps just the newest sample and
+    :meth:`take` fetches it on demand, as ``rclpy.wait_for_message`` does.
+
+    Parameters
+    ----------
+    node
+        The owning node (its context and name; the helper node is ``<name>_latest``).
+    msg_type, topic
+        As for ``create_subscription``.
+    qos
+        Depth is forced to 1 (keep-last): only the newest sample matters.
+    """
+
+    def __init__(self, node: Node, msg_type: Any, topic: str, qos: QoSProfile) -> None:
+        self._node = rclpy.create_node(
+            f"{node.get_name()}_latest", namespace=node.get_namespace(), context=node.context,
+            start_parameter_services=False, enable_rosout=False)
+        profile = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                             reliability=qos.reliability, durability=qos.durability)
+        self._sub = self._node.create_subscription(msg_type, topic, _never_called, profile)
+        self.msg: Any = None
+        self.taken = 0
+
+    def take(self) -> Any:
+        """The newest message received so far (``None`` before the first one)."""
+        handle = self._sub.handle
+        with handle:
+            while True:
+                got = handle.take_message(self._sub.msg_type, False)
+                if got is None:
+                    break
+                self.msg = got[0]
+                self.taken += 1
+        return self.msg
+
+    def destroy(self) -> None:
+        """Destroy the helper node (and its subscription)."""
+        self._node.destroy_node()
+
+
+def _never_called(msg: Any) -> None:  # noqa: ARG001 - LatestMessage's node is never spun
+    """Callback of :class:`LatestMessage`'s subscription (its node is in no executor)."""
+
+
+def priority_range(v: Any) -> str | None:
+    """Check: a SCHED_FIFO priority 1-99, or 0 for normal scheduling."""
+    return None if 0 <= v <= 99 else "must be 0 (normal scheduling) or a priority 1-99"
+
+
+def declare_realtime_priority(node: Node) -> int:
+    """Declare ``realtime_priority`` and apply it to every thread of the process.
+
+    As ros2_control's ``thread_priority``: ``SCHED_FIFO`` at that priority for the executor
+    thread *and* the DDS threads that deliver its messages (the whole control path), so the
+    1 kHz loop is not queued behind a recorder or a planner on a small machine. Needs
+    ``CAP_SYS_NICE`` or an ``rtprio`` limit; if refused, a warning and normal scheduling.
+    The kernel's real-time throttling (``sched_rt_runtime_us``) still leaves CPU to others.
+
+    Returns the priority in effect (0 = normal scheduling).
+    """
+    priority = declare(node, "realtime_priority", 0, "SCHED_FIFO priority (1-99) of all "
+                       "threads of this process, as ros2_control's thread_priority; "
+                       "0 = normal scheduling", kind=int, check=priority_range, read_only=True)
+    if priority == 0:
+        return 0
+    problem = set_process_realtime_priority(priority)
+    if problem:
+        node.get_logger().warning(f"realtime_priority {priority} not applied ({problem}); "
+                                  "running with normal scheduling")
+        return 0
+    node.get_logger().info(f"SCHED_FIFO priority {priority} for all threads")
+    return priority
+
+
+def set_process_realtime_priority(priority: int) -> str | None:
+    """``SCHED_FIFO`` at ``priority`` for every thread of this process (Linux).
+
+    Threads started later inherit it from their creator. Returns None on success, else why
+    not (no permission, not Linux).
+    """
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+        param = os.sched_param(priority)
+        for tid in tids:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+    except (OSError, AttributeError) as exc:
+        return getattr(exc, "strerror", None) or str(exc)
+    return None
+
+
 # --------------------------------------------------------------------------------------------
 # main wrapper
 # --------------------------------------------------------------------------------------------
@@ -368,7 +464,20 @@ def run_node(node_cls: Callable[[], Node], args: Sequence[str] | None = None,
     Returns the exit code: 0 on a clean stop, 2 for a :class:`UserError` (bad parameter,
     bad file; printed as one line), 1 for a ROS initialisation failure.
     """
-    prog = prog or getattr(node_cls, "NODE_NAME", None) or "aac_ros"
+    return run_nodes([node_cls], args, prog)
+
+
+def run_nodes(node_classes: Sequence[Callable[[], Node]], args: Sequence[str] | None = None,
+              prog: str | None = None) -> int:
+    """Run several nodes in this process, one executor, until Ctrl-C / SIGTERM / shutdown.
+
+    :func:`run_node` for one node; ``aac-ros compose`` for several (composition). The nodes
+    are created in order; if one fails, those already created are closed and destroyed.
+    The executor is the ``EventsExecutor`` if every node prefers it (see
+    :func:`make_executor`). Exit codes as :func:`run_node`.
+    """
+    prog = prog or (getattr(node_classes[0], "NODE_NAME", None) if len(node_classes) == 1
+                    else None) or "aac_ros"
     from aac_ros.paths import ensure_ament_prefix
 
     ensure_ament_prefix()
@@ -378,13 +487,16 @@ def run_node(node_cls: Callable[[], Node], args: Sequence[str] | None = None,
     except Exception as exc:  # noqa: BLE001 - e.g. a params file rcl cannot parse
         print(f"{prog}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
-    node = None
+    nodes: list[Node] = []
     code = 0
     executor = None
     try:
-        node = node_cls()
-        executor = make_executor(getattr(node, "PREFER_EVENTS_EXECUTOR", False))
-        executor.add_node(node)
+        for node_cls in node_classes:
+            nodes.append(node_cls())
+        executor = make_executor(all(getattr(n, "PREFER_EVENTS_EXECUTOR", False)
+                                     for n in nodes))
+        for node in nodes:
+            executor.add_node(node)
         if isinstance(executor, SingleThreadedExecutor):
             executor.spin()
         else:
@@ -406,7 +518,7 @@ def run_node(node_cls: Callable[[], Node], args: Sequence[str] | None = None,
         code = 0
         del exc
     finally:
-        if node is not None:
+        for node in nodes:
             close = getattr(node, "close", None)
             if callable(close):
                 try:
@@ -418,7 +530,7 @@ def run_node(node_cls: Callable[[], Node], args: Sequence[str] | None = None,
                 executor.shutdown()
             except Exception:  # noqa: BLE001
                 pass
-        if node is not None:
+        for node in nodes:
             try:
                 node.destroy_node()
             except Exception:  # noqa: BLE001

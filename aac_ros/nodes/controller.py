@@ -19,8 +19,9 @@ Per joint state (``/joint_states``, stamped t):
 A re-published state (same stamp as the last one) gets the same command again without
 re-evaluating the policy. Watchdog (steady clock): no joint state for ``state_timeout`` →
 ``/diagnostics`` ``fault: no joint states`` and no commands; when states come back the
-controller resumes (holding, or tracking a plan still in progress). Compute time per tick
-(callback entry to publish) is kept in a ring buffer; median and p99 go to ``/diagnostics``.
+controller resumes (holding, or tracking a plan still in progress). Per tick the compute time
+(callback entry to the command ready) and the callback time (to after the publish) are kept
+in ring buffers; medians and p99 go to ``/diagnostics`` (``compute_*_us``, ``callback_*_us``).
 """
 from __future__ import annotations
 
@@ -33,7 +34,8 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import (ERROR, LATCHED_QOS, OK, STATE_PUB_QOS, STATE_QOS, WARN,
-                                  Diagnostics, JointStateView, declare, load_model, non_negative,
+                                  Diagnostics, JointStateView, declare, declare_realtime_priority,
+                                  load_model, non_negative,
                                   positive, run_node, stamp_key, stamp_to_ns, steady_clock,
                                   topic_name)
 
@@ -77,6 +79,7 @@ class Controller(Node):
         policy_topic = declare(self, "policy_topic", "/aac/policy", "subscribed AAC policy "
                                "(transient local)", check=topic_name)
         diag_rate = declare(self, "diagnostics_rate", 1.0, "diagnostics rate, Hz", check=positive)
+        self.realtime_priority = declare_realtime_priority(self)
 
         from aac_ros.core.model import TorqueMap
         from aac_ros.core.policy import PolicyTracker
@@ -113,7 +116,8 @@ class Controller(Node):
         self._cmd.data = [0.0] * n
         self._cmd_view = np.frombuffer(self._cmd.data, dtype=np.float64)
         self._last_stamp_ns = -1
-        self._compute_ns = np.zeros(RING, dtype=np.int64)
+        self._compute_ns = np.zeros(RING, dtype=np.int64)   # state in -> command ready
+        self._callback_ns = np.zeros(RING, dtype=np.int64)  # ... -> published
         self.ticks = 0
         self.republished_states = 0
         self.policies = 0
@@ -169,9 +173,12 @@ class Controller(Node):
         tau = self.torque(self._q, self._v, u)
         np.take(tau, self._cmd_order, out=self._cmd_view)
         self._cmd.layout.data_offset = stamp_key(msg.header.stamp)
+        t1 = time.perf_counter_ns()
         self._cmd_pub.publish(self._cmd)
         self._last_stamp_ns = t_ns
-        self._compute_ns[self.ticks % RING] = time.perf_counter_ns() - t0
+        slot = self.ticks % RING
+        self._compute_ns[slot] = t1 - t0
+        self._callback_ns[slot] = time.perf_counter_ns() - t0
         self.ticks += 1
 
     def _watchdog(self) -> None:
@@ -191,16 +198,22 @@ class Controller(Node):
             self._publish_diagnostics()
 
     # ---- diagnostics ------------------------------------------------------------------------
-    def compute_stats_us(self) -> tuple[float, float]:
-        """Median and 99th percentile of the per-tick compute time (µs) over the last ticks."""
+    def compute_stats_us(self, publish: bool = False) -> tuple[float, float]:
+        """Median and 99th percentile (µs, wall) per tick over the last ``RING`` ticks.
+
+        Compute: callback entry (state message in hand) to the command ready — reading the
+        state, the policy law, the torque map. With ``publish=True``: to after the DDS publish
+        (serialisation and hand-over to the transport) instead.
+        """
         k = min(self.ticks, RING)
         if k == 0:
             return float("nan"), float("nan")
-        samples = self._compute_ns[:k] * 1e-3
+        samples = (self._callback_ns if publish else self._compute_ns)[:k] * 1e-3
         return float(np.median(samples)), float(np.percentile(samples, 99))
 
     def _publish_diagnostics(self) -> None:
         med, p99 = self.compute_stats_us()
+        cb_med, cb_p99 = self.compute_stats_us(publish=True)
         if self.fault:
             level, message = ERROR, "fault: no joint states"
         elif self.ticks == 0:
@@ -216,6 +229,8 @@ class Controller(Node):
             "saturation_count": self.torque.saturation_count,
             "saturated_last": self.torque.saturated_last,
             "compute_median_us": med, "compute_p99_us": p99,
+            "callback_median_us": cb_med, "callback_p99_us": cb_p99,
+            "realtime_priority": self.realtime_priority,
             "policies": self.policies, "bad_policies": self.bad_policies,
             "republished_states": self.republished_states, "bad_states": self._state.bad,
         })

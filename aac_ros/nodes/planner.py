@@ -2,7 +2,9 @@
 
 Subscribes ``/aac/goal`` (``trajectory_msgs/JointTrajectory``: each point = target angles ξ_i
 and ``time_from_start`` t_i; ``header.stamp`` = start time, zero = now; ``header.frame_id`` =
-goal id, echoed in the acknowledgement) and ``/joint_states``.
+goal id, echoed in the acknowledgement) and ``/joint_states`` (only the newest state is kept
+and read when a goal arrives: :class:`~aac_ros.nodes.common.LatestMessage`, no callback per
+state).
 
 For each goal:
 
@@ -39,8 +41,9 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from aac_ros.core.goal import GoalRejected, validate_goal
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import (ERROR, GOAL_QOS, LATCHED_QOS, OK, STATE_QOS, Diagnostics,
-                                  JointStateView, declare, load_model, non_negative, positive,
-                                  run_node, set_stamp_ns, stamp_to_ns, steady_clock, topic_name)
+                                  JointStateView, LatestMessage, declare, load_model,
+                                  non_negative, positive, run_node, set_stamp_ns, stamp_to_ns,
+                                  steady_clock, topic_name)
 
 ACK_NAME = "aac_ros/planner/goal"
 
@@ -113,22 +116,25 @@ class Planner(Node):
         self.diag = Diagnostics(self, "aac_ros/planner")
         self._policy_pub = self.create_publisher(Float64MultiArray, policy_topic, LATCHED_QOS)
         self._plan_pub = self.create_publisher(JointTrajectory, plan_topic, LATCHED_QOS)
-        self.create_subscription(JointState, state_topic, self._on_state, STATE_QOS)
+        # the state when a goal arrives, not a callback per 1 kHz state (see LatestMessage)
+        self._latest_state = LatestMessage(self, JointState, state_topic, STATE_QOS)
         self.create_subscription(JointTrajectory, goal_topic, self._on_goal, GOAL_QOS)
         self.create_timer(1.0 / diag_rate, self._publish_diagnostics, clock=steady_clock())
         self.get_logger().info(f"ready: {n} joints, task window {self.window:g} s, p_angle "
                                f"{p_angle:g}, q {q:g}, max horizon {self.max_horizon:g} s")
 
     # ---- callbacks --------------------------------------------------------------------------
-    def _on_state(self, msg: JointState) -> None:
-        self._state.read(msg)
+    def _read_state(self) -> bool:
+        """Read the newest joint state into ``self._state``; False if there is none (usable)."""
+        msg = self._latest_state.take()
+        return msg is not None and self._state.read(msg)
 
     def _on_goal(self, msg: JointTrajectory) -> None:
         self.plan_id += 1
         goal_id = msg.header.frame_id or f"goal-{self.plan_id}"
         now_ns = self.get_clock().now().nanoseconds
         try:
-            if self._state.stamp_ns < 0:
+            if not self._read_state():
                 raise GoalRejected("no_state", "no joint state received yet: cannot plan")
             start_ns = stamp_to_ns(msg.header.stamp)
             goal = validate_goal(
@@ -227,8 +233,12 @@ class Planner(Node):
         self.diag.publish_many([Diagnostics.status(ACK_NAME, ERROR, text, {
             "goal_id": goal_id, "result": "rejected", "reason": reason})])
 
+    def close(self) -> None:
+        """Destroy the helper node of the latest-state reader (called by ``run_node``)."""
+        self._latest_state.destroy()
+
     def _publish_diagnostics(self) -> None:
-        self.diag.publish(OK, "ready" if self._state.stamp_ns >= 0 else "waiting for joint states", {
+        self.diag.publish(OK, "ready" if self._read_state() else "waiting for joint states", {
             "accepted": self.accepted, "rejected": self.rejected, "plan_id": self.plan_id,
             "last_solve_ms": self.last_solve_ms, "last_result": self.last_result,
             "undelivered": self.undelivered})

@@ -27,7 +27,7 @@ else the log time.
 
 SIGINT/SIGTERM: rclpy's signal handlers shut the context down, the executor returns (the
 callback being run finishes first: no ``KeyboardInterrupt`` half-way through a record) and
-``main`` closes the bag (last chunk, MCAP summary, final ``metadata.yaml``). Per-topic counts
+:meth:`Recorder.close` (from ``run_node``) closes the bag (last chunk, MCAP summary, final ``metadata.yaml``). Per-topic counts
 are published on ``/diagnostics`` every ``diagnostics_period`` seconds.
 """
 from __future__ import annotations
@@ -39,9 +39,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -50,8 +48,8 @@ from rcl_interfaces.msg import ParameterDescriptor
 from aac_ros.bag import schema
 from aac_ros.bag.writer import BagWriter
 from aac_ros.errors import UserError
-from aac_ros.nodes.common import make_executor, quiet_python_signal_handlers
-from aac_ros.paths import config_path, ensure_ament_prefix
+from aac_ros.nodes.common import run_node
+from aac_ros.paths import config_path
 
 NODE_NAME = "recorder"
 
@@ -134,6 +132,9 @@ def adapt_qos(endpoints: Sequence[Any], depth: int) -> QoSProfile:
 
 class Recorder(Node):
     """Records the selected topics into a bag; see the module docstring."""
+
+    NODE_NAME = NODE_NAME
+    PREFER_EVENTS_EXECUTOR = True  # about half the CPU per message of the default executor
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
@@ -283,40 +284,8 @@ def bound_heap_growth(threshold: int = 128 * 1024) -> bool:
 
 def main(args: Sequence[str] | None = None) -> int:
     """Run the recorder until SIGINT/SIGTERM, then close the bag; returns the exit code."""
-    ensure_ament_prefix()
     bound_heap_growth()
-    quiet_python_signal_handlers()  # a signal must not tear the record being written
-    rclpy.init(args=default_params_args(args, "recorder.yaml"))
-    node: Recorder | None = None
-    code = 0
-    try:
-        node = Recorder()
-        # rclpy.experimental.EventsExecutor: a fraction of the default executor's cost per
-        # message. Its spin() neither fires timers nor returns on SIGINT here (rclpy 7.1.6
-        # wheel), so it is driven by spin_once, as aac_ros.nodes.common.run_node does.
-        executor = make_executor(prefer_events=True)
-        executor.add_node(node)
-        if isinstance(executor, SingleThreadedExecutor):
-            executor.spin()
-        else:
-            while rclpy.ok():
-                executor.spin_once(timeout_sec=0.1)
-    except UserError as exc:
-        print(f"{NODE_NAME}: error: {exc}", file=sys.stderr)
-        code = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RuntimeError:
-        # a signal can invalidate the context while the executor is waiting
-        # ("context is not valid"): a normal shutdown; anything else is a real error
-        if rclpy.ok():
-            raise
-    finally:
-        if node is not None:
-            node.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+    return run_node(Recorder, default_params_args(args, "recorder.yaml"))
 
 
 if __name__ == "__main__":

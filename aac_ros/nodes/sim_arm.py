@@ -41,7 +41,8 @@ from std_msgs.msg import Float64MultiArray
 
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import (ERROR, OK, STATE_PUB_QOS, STATE_QOS, WARN,
-                                  Diagnostics, declare, load_model, non_negative, one_of, positive,
+                                  Diagnostics, declare, declare_realtime_priority, load_model,
+                                  non_negative, one_of, positive,
                                   run_node, set_stamp_ns, stamp_key, steady_clock, topic_name)
 
 
@@ -91,6 +92,7 @@ class SimArm(Node):
         cmd_topic = declare(self, "command_topic", "/effort_controller/commands",
                             "subscribed torques (Float64MultiArray)", check=topic_name)
         diag_rate = declare(self, "diagnostics_rate", 1.0, "diagnostics rate, Hz", check=positive)
+        self.realtime_priority = declare_realtime_priority(self)
 
         self.model = load_model(urdf)
         n = self.n = self.model.n
@@ -291,6 +293,7 @@ class SimArm(Node):
             "bad_commands": self.bad_commands, "late_commands": self.late_commands,
             "missing_commands": self.missing_commands, "overruns": self.overruns,
             "safe_action": self.safe_active, "safe_action_ticks": self.safe_ticks,
+            "realtime_priority": self.realtime_priority,
         }
         self.diag.publish(level, message, values)
 
