@@ -19,7 +19,7 @@ def _plan(n=3, seed=0):
 
 def test_policy_array_round_trip_is_exact_and_layout_matches_docs():
     pr, sol, pol = _plan()
-    arr = pol.to_array()
+    arr = pol.to_array("full")
     back = Policy.from_array(arr)
     for name in ("w1", "w2", "xi", "gate", "final_target"):
         np.testing.assert_array_equal(getattr(back, name), getattr(pol, name))
@@ -37,7 +37,52 @@ def test_policy_array_round_trip_is_exact_and_layout_matches_docs():
     assert dims[0] == ("step", T, T * n * C) and arr.size == H + dims[0][2]
 
 
+def test_per_joint_layout_is_the_same_policy_in_fewer_values():
+    """Version 2 (separable reach): exact round trip, documented addressing, 6 per row."""
+    pr, sol, pol = _plan(n=4, seed=3)
+    n, T = pol.n, pol.steps
+    assert pol.per_joint  # the reach problem is separable: u_j sees joint j's state only
+    arr = pol.to_array()  # auto -> per joint
+    assert arr[0] == 2.0 and arr[7] == 6
+    H, C = 8 + n, 6
+    assert arr.size == H + T * n * C
+    assert pol.to_array("full").size == H + T * n * (3 * n + 3)
+    k, j = 77, 3
+    row = arr[H + (k * n + j) * C:H + (k * n + j + 1) * C]
+    assert row[0] == sol.w1[k, j]
+    assert list(row[1:4]) == [sol.w2[k, j, j], sol.w2[k, j, n + j], sol.w2[k, j, 2 * n + j]]
+    assert row[4] == pr.y[k, j, 0] and row[5] == pr.gate[k]
+    back = Policy.from_array(arr)
+    for name in ("w1", "w2", "xi", "gate", "final_target"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(pol, name))
+    assert Policy.layout_dims(n, T, pol.coefficients())[0] == ("step", T, T * n * C)
+    # the tracker gives bit-identical accelerations from either message
+    rng = np.random.default_rng(0)
+    trackers = []
+    for layout in ("full", "per_joint"):
+        tr = PolicyTracker(n, R.hold_gains(1e-3))
+        tr.set_policy(Policy.from_array(pol.to_array(layout)))
+        trackers.append(tr)
+    for i in range(0, T, 97):
+        q, v = rng.normal(size=n), rng.normal(size=n)
+        t_ns = pol.start_ns + i * 1_000_000
+        a, b = (tr.acceleration(t_ns, q, v).copy() for tr in trackers)
+        np.testing.assert_array_equal(a, b)
+
+
+def test_coupled_policy_keeps_full_rows():
+    _, _, pol = _plan(n=3, seed=4)
+    pol.w2[10, 0, 4] = 1e-12  # joint 0 now depends on joint 1's integral state
+    assert not pol.per_joint
+    arr = pol.to_array()
+    assert arr[0] == 1.0 and arr[7] == 3 * 3 + 3
+    np.testing.assert_array_equal(Policy.from_array(arr).w2, pol.w2)
+    with pytest.raises(ValueError, match="couples joints"):
+        pol.to_array("per_joint")
+
+
 @pytest.mark.parametrize("mutate, match", [
+    (lambda a: np.where(np.arange(a.size) == 7, 24.0, a), "coefficients"),  # v2 header, v1 C
     (lambda a: a[:5], "too short"),
     (lambda a: np.concatenate([a, [0.0]]), "expected"),
     (lambda a: np.where(np.arange(a.size) == 20, np.nan, a), "NaN"),

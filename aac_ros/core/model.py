@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from aac_ros.core.tick import clip_count, midstep_state
 from aac_ros.errors import UserError
 
 __all__ = ["ArmModel", "TorqueMap", "IKError", "REVOLUTE_JOINT_TYPES"]
@@ -429,8 +430,6 @@ class TorqueMap:
         self._tau = np.zeros(n)
         self._qm = np.zeros(n)
         self._vm = np.zeros(n)
-        self._mask = np.zeros(n, dtype=bool)
-        self._mask2 = np.zeros(n, dtype=bool)
         self.saturated_last: int = 0
         self.saturation_count: int = 0
 
@@ -438,24 +437,13 @@ class TorqueMap:
         """Saturated torque (N·m) at state ``(q, v)`` for the acceleration ``u`` (rad/s²)."""
         h = self.midstep_dt
         if h > 0.0:
-            qm, vm = self._qm, self._vm
-            np.multiply(u, h / 4, out=qm)
-            qm += v
-            qm *= h / 2
-            qm += q                            # q + h/2 v + h²/8 u
-            np.multiply(u, h / 2, out=vm)
-            vm += v                            # v + h/2 u
-            q, v = qm, vm
+            midstep_state(h, q, v, u, self._qm, self._vm)  # q + h/2 v + h²/8 u, v + h/2 u
+            q, v = self._qm, self._vm
         raw = pin.rnea(self._model, self._data, q, v, u)
-        tau = self._tau
-        np.greater(raw, self._hi, out=self._mask)
-        np.less(raw, self._lo, out=self._mask2)
-        np.logical_or(self._mask, self._mask2, out=self._mask)
-        np.clip(raw, self._lo, self._hi, out=tau)
-        k = int(np.count_nonzero(self._mask))
+        k = clip_count(raw, self._lo, self._hi, self._tau)
         self.saturated_last = k
         self.saturation_count += k
-        return tau
+        return self._tau
 
     def reset_counts(self) -> None:
         """Zero ``saturated_last`` and ``saturation_count``."""

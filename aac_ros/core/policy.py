@@ -3,16 +3,27 @@ r"""Time-indexed affine policy ``u_k = w1_k + w2_k x`` and the per-tick tracker 
 Flat message layout (``std_msgs/Float64MultiArray`` on ``/aac/policy``; README "Policy message")::
 
     data[0:H]   header, H = HEADER_FIXED + n:
-                [0] format version (1)        [1] plan id
+                [0] format version (1 or 2)   [1] plan id
                 [2] start time, whole seconds [3] start time, nanoseconds   (ROS time of step 0)
                 [4] dt (s)                    [5] n (joints)
-                [6] T (steps)                 [7] coefficients per row (3n + 3)
+                [6] T (steps)                 [7] C, coefficients per row
                 [8 : 8+n] final target ξ_T (rad), held after the plan
-    data[H + (k·n + j)·C + c]   row of step k, joint j, C = 3n + 3 coefficients:
-                c = 0            w1_k[j]                 (rad/s²)
-                c = 1 … 3n       w2_k[j, :]              (state order [θ, θ̄, θ̇])
-                c = 3n + 1       ξ_k[j], target angle in force at step k (rad)
-                c = 3n + 2       σ_k, task-window gate of step k (same for every j)
+    data[H + (k·n + j)·C + c]   row of step k, joint j:
+
+    version 1 (full rows, C = 3n + 3)        version 2 (per-joint rows, C = 6)
+    c = 0        w1_k[j]          (rad/s²)   c = 0   w1_k[j]
+    c = 1 … 3n   w2_k[j, :]  (state order    c = 1   w2_k[j, j]      (gain on θ_j)
+                 [θ, θ̄, θ̇])                 c = 2   w2_k[j, n + j]  (gain on θ̄_j)
+                                             c = 3   w2_k[j, 2n + j] (gain on θ̇_j)
+    c = 3n + 1   ξ_k[j], target angle in     c = 4   ξ_k[j]
+                 force at step k (rad)
+    c = 3n + 2   σ_k, task-window gate of    c = 5   σ_k
+                 step k (same for every j)
+
+Version 2 is used when every ``u_j`` depends on joint j's own state only (``w2_k[j, i] = 0``
+off the three per-joint columns — a separable problem such as the paper's reach, whose
+sweep is per joint anyway): the same policy, exactly, in a quarter of the size for 7 joints
+(0.44 MB instead of 1.75 MB for a 1.3 s plan). Coupled problems use version 1.
 
 ``layout.data_offset = H`` and ``layout.dim = [("step", T, T·n·C), ("joint", n, n·C),
 ("coefficient", C, C)]`` — the standard row-major MultiArray description of the block after the
@@ -25,8 +36,18 @@ from typing import Optional
 
 import numpy as np
 
-FORMAT_VERSION = 1.0
+from aac_ros.core.tick import hold_step, track_step
+
+FORMAT_VERSION = 1.0           #: full rows, C = 3n + 3
+FORMAT_VERSION_PER_JOINT = 2.0  #: per-joint rows, C = 6
+PER_JOINT_COEFFICIENTS = 6
 HEADER_FIXED = 8
+
+
+def per_joint_columns(n: int) -> np.ndarray:
+    """(n, 3) column indices of joint j's own state ``[θ_j, θ̄_j, θ̇_j]`` in ``x``."""
+    j = np.arange(n)
+    return np.stack([j, n + j, 2 * n + j], axis=1)
 
 
 @dataclass
@@ -103,26 +124,59 @@ class Policy:
                    float(solution.dt), solution.w1, solution.w2, np.asarray(xi, float)[:T],
                    np.asarray(solution.gate, float), np.asarray(final_target, float))
 
-    def to_array(self) -> np.ndarray:
-        """Flat float64 array in the layout of the module docstring."""
+    @property
+    def per_joint(self) -> bool:
+        """Whether every ``u_j`` depends only on joint j's own ``[θ_j, θ̄_j, θ̇_j]`` (exactly)."""
+        n = self.n
+        off = np.ones((n, 3 * n), dtype=bool)
+        off[np.arange(n)[:, None], per_joint_columns(n)] = False
+        return not np.any(self.w2[:, off])
+
+    def coefficients(self, layout: str = "auto") -> int:
+        """C, the coefficients per row of :meth:`to_array` with this ``layout``."""
+        return PER_JOINT_COEFFICIENTS if self._layout(layout) == "per_joint" else 3 * self.n + 3
+
+    def _layout(self, layout: str) -> str:
+        if layout not in ("auto", "full", "per_joint"):
+            raise ValueError(f"layout must be auto, full or per_joint, got {layout!r}")
+        if layout == "auto":
+            return "per_joint" if self.per_joint else "full"
+        if layout == "per_joint" and not self.per_joint:
+            raise ValueError("the policy couples joints: it has no per-joint layout")
+        return layout
+
+    def to_array(self, layout: str = "auto") -> np.ndarray:
+        """Flat float64 array in the layout of the module docstring.
+
+        ``layout``: ``"full"`` (version 1), ``"per_joint"`` (version 2; ValueError if the
+        policy couples joints) or ``"auto"`` (version 2 when possible).
+        """
         T, n = self.steps, self.n
-        C = 3 * n + 3
+        per_joint = self._layout(layout) == "per_joint"
+        C = self.coefficients(layout)
         H = HEADER_FIXED + n
         out = np.empty(H + T * n * C)
-        out[:HEADER_FIXED] = (FORMAT_VERSION, self.plan_id, self.start_sec, self.start_nanosec,
-                              self.dt, n, T, C)
+        out[:HEADER_FIXED] = (FORMAT_VERSION_PER_JOINT if per_joint else FORMAT_VERSION,
+                              self.plan_id, self.start_sec, self.start_nanosec, self.dt, n, T, C)
         out[HEADER_FIXED:H] = self.final_target
         body = out[H:].reshape(T, n, C)
         body[:, :, 0] = self.w1
-        body[:, :, 1:3 * n + 1] = self.w2
-        body[:, :, 3 * n + 1] = self.xi
-        body[:, :, 3 * n + 2] = self.gate[:, None]
+        if per_joint:
+            body[:, :, 1:4] = self.w2[:, np.arange(n)[:, None], per_joint_columns(n)]
+        else:
+            body[:, :, 1:3 * n + 1] = self.w2
+        body[:, :, C - 2] = self.xi
+        body[:, :, C - 1] = self.gate[:, None]
         return out
 
     @staticmethod
-    def layout_dims(n: int, steps: int) -> list[tuple[str, int, int]]:
-        """``(label, size, stride)`` of the MultiArray layout after the header."""
-        C = 3 * n + 3
+    def layout_dims(n: int, steps: int, coefficients: int | None = None
+                    ) -> list[tuple[str, int, int]]:
+        """``(label, size, stride)`` of the MultiArray layout after the header.
+
+        ``coefficients`` = C of the message (default the full rows' 3n + 3).
+        """
+        C = 3 * n + 3 if coefficients is None else int(coefficients)
         return [("step", steps, steps * n * C), ("joint", n, n * C), ("coefficient", C, C)]
 
     @classmethod
@@ -132,26 +186,34 @@ class Policy:
         if data.ndim != 1 or data.size < HEADER_FIXED:
             raise ValueError(f"policy message too short ({data.size} values)")
         version, plan_id, sec, nsec, dt, n, T, C = data[:HEADER_FIXED]
-        if version != FORMAT_VERSION:
+        if version not in (FORMAT_VERSION, FORMAT_VERSION_PER_JOINT):
             raise ValueError(f"unsupported policy format version {version}")
         if not (n >= 1 and T >= 1 and n == int(n) and T == int(T)):
             raise ValueError(f"bad policy dimensions n={n}, T={T}")
         n, T = int(n), int(T)
-        if C != 3 * n + 3:
-            raise ValueError(f"policy rows have {C} coefficients, expected {3 * n + 3}")
+        per_joint = version == FORMAT_VERSION_PER_JOINT
+        expected_C = PER_JOINT_COEFFICIENTS if per_joint else 3 * n + 3
+        if C != expected_C:
+            raise ValueError(f"policy rows have {C} coefficients, expected {expected_C} "
+                             f"(format version {version:g})")
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"bad policy step dt={dt}")
         H = HEADER_FIXED + n
-        if data.size != H + T * n * (3 * n + 3):
-            raise ValueError(f"policy message has {data.size} values, expected {H + T * n * (3 * n + 3)}")
+        if data.size != H + T * n * expected_C:
+            raise ValueError(f"policy message has {data.size} values, expected "
+                             f"{H + T * n * expected_C}")
         if not np.all(np.isfinite(data)):
             raise ValueError("policy message contains NaN or inf")
-        body = data[H:].reshape(T, n, 3 * n + 3)
+        body = data[H:].reshape(T, n, expected_C)
+        if per_joint:
+            w2 = np.zeros((T, n, 3 * n))
+            w2[:, np.arange(n)[:, None], per_joint_columns(n)] = body[:, :, 1:4]
+        else:
+            w2 = np.ascontiguousarray(body[:, :, 1:3 * n + 1])
         return cls(int(plan_id), int(sec), int(nsec), float(dt),
-                   np.ascontiguousarray(body[:, :, 0]),
-                   np.ascontiguousarray(body[:, :, 1:3 * n + 1]),
-                   np.ascontiguousarray(body[:, :, 3 * n + 1]),
-                   np.ascontiguousarray(body[:, 0, 3 * n + 2]),
+                   np.ascontiguousarray(body[:, :, 0]), w2,
+                   np.ascontiguousarray(body[:, :, expected_C - 2]),
+                   np.ascontiguousarray(body[:, 0, expected_C - 1]),
                    data[HEADER_FIXED:H].copy())
 
 
@@ -186,6 +248,7 @@ class PolicyTracker:
         self.n = int(n)
         self.dt = float(dt)
         self.hold_K = np.asarray(hold_K, float).reshape(3)
+        self._K0, self._K1, self._K2 = (float(k) for k in self.hold_K)
         self.hold_integral_limit = float(hold_integral_limit)
         self.policy: Optional[Policy] = None
         self.mode = "idle"
@@ -194,9 +257,7 @@ class PolicyTracker:
         self._x = np.zeros(3 * self.n)
         self._integral = self._x[self.n:2 * self.n]      # θ̄ view inside x
         self._hold_integral = np.zeros(self.n)
-        self._err = np.zeros(self.n)
         self._u = np.zeros(self.n)
-        self._tmp = np.zeros(self.n)
         self.step = -1
 
     def set_policy(self, policy: Policy) -> None:
@@ -223,25 +284,9 @@ class PolicyTracker:
             if 0 <= k < pol.steps:
                 self.step = k
                 self.mode = "tracking"
-                x = self._x
-                x[:self.n] = q
-                x[2 * self.n:] = v
-                u = self._u
-                np.dot(pol.w2[k], x, out=u)
-                u += pol.w1[k]
-                sigma = pol.gate[k]
-                if sigma != 0.0:
-                    h = self.dt
-                    e = self._err
-                    np.subtract(q, pol.xi[k], out=e)
-                    e *= h
-                    np.multiply(v, 0.5 * h * h, out=self._tmp)
-                    e += self._tmp
-                    np.multiply(u, h * h * h / 6.0, out=self._tmp)
-                    e += self._tmp
-                    e *= sigma
-                    self._integral += e
-                return u
+                track_step(pol.w1[k], pol.w2[k], pol.xi[k], float(pol.gate[k]), self.dt,
+                           q, v, self._x, self._u)
+                return self._u
             if k >= pol.steps:               # plan finished: hold its final target
                 self.set_hold_target(pol.final_target)
                 self.policy = None
@@ -254,21 +299,7 @@ class PolicyTracker:
     def _hold(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         self.mode = "holding"
         self.step = -1
-        K0, K1, K2 = self.hold_K
-        e, u, ib = self._err, self._u, self._hold_integral
-        np.subtract(q, self.hold_target, out=e)
-        np.multiply(e, -K0, out=u)
-        np.multiply(ib, K1, out=self._tmp)
-        u -= self._tmp
-        np.multiply(v, K2, out=self._tmp)
-        u -= self._tmp
-        # exact ZOH update of the hold integral, then anti-windup clamp
-        h = self.dt
-        e *= h
-        np.multiply(v, 0.5 * h * h, out=self._tmp)
-        e += self._tmp
-        np.multiply(u, h * h * h / 6.0, out=self._tmp)
-        e += self._tmp
-        ib += e
-        np.clip(ib, -self.hold_integral_limit, self.hold_integral_limit, out=ib)
-        return u
+        # u = −K·[θ − ξ, θ̄, θ̇]; exact ZOH update of the hold integral, anti-windup clamp
+        hold_step(self._K0, self._K1, self._K2, self.dt, self.hold_integral_limit, q, v,
+                  self.hold_target, self._hold_integral, self._u)
+        return self._u

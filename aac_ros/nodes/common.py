@@ -386,6 +386,51 @@ def _never_called(msg: Any) -> None:  # noqa: ARG001 - LatestMessage's node is n
     """Callback of :class:`LatestMessage`'s subscription (its node is in no executor)."""
 
 
+class OnDemandSimTime:
+    """Sim time (``use_sim_time``) without an executor callback per ``/clock`` message.
+
+    rclpy's ``TimeSource`` subscribes to ``/clock`` and runs a Python callback for each
+    message: a thousand a second in lockstep, in a node that may read its clock once a second
+    (the controller: diagnostics stamps; the planner: a goal's "now"). This replaces that
+    subscription by a :class:`LatestMessage` and hands the newest ``/clock`` to the
+    ``TimeSource`` when :meth:`update` is called, just before the clock is read. Without
+    ``use_sim_time`` it does nothing. (Uses rclpy's ``Node._time_source``; if a future rclpy
+    lacks it, the standard per-message subscription stays and ``update`` is a no-op.)
+    """
+
+    def __init__(self, node: Node) -> None:
+        self._source = getattr(node, "_time_source", None)
+        self._reader: LatestMessage | None = None
+        sub = getattr(self._source, "_clock_sub", None)
+        if self._source is None or sub is None or not self._source.ros_time_is_active:
+            return
+        from rosgraph_msgs.msg import Clock as ClockMsg
+
+        node.destroy_subscription(sub)
+        self._source._clock_sub = None
+        self._reader = LatestMessage(node, ClockMsg, "/clock", QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=1,
+            reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE))
+
+    @property
+    def active(self) -> bool:
+        """Whether ``/clock`` is read on demand (``use_sim_time`` was true)."""
+        return self._reader is not None
+
+    def update(self) -> None:
+        """Set the node's ROS clock to the newest ``/clock`` received (if any)."""
+        if self._reader is not None:
+            msg = self._reader.take()
+            if msg is not None and self._source._clock_sub is None:
+                self._source.clock_callback(msg)
+
+    def destroy(self) -> None:
+        """Destroy the ``/clock`` reader."""
+        if self._reader is not None:
+            self._reader.destroy()
+            self._reader = None
+
+
 def priority_range(v: Any) -> str | None:
     """Check: a SCHED_FIFO priority 1-99, or 0 for normal scheduling."""
     return None if 0 <= v <= 99 else "must be 0 (normal scheduling) or a priority 1-99"

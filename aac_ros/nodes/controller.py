@@ -34,8 +34,8 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import (ERROR, LATCHED_QOS, OK, STATE_PUB_QOS, STATE_QOS, WARN,
-                                  Diagnostics, JointStateView, declare, declare_realtime_priority,
-                                  load_model, non_negative,
+                                  Diagnostics, JointStateView, OnDemandSimTime, declare,
+                                  declare_realtime_priority, load_model, non_negative,
                                   positive, run_node, stamp_key, stamp_to_ns, steady_clock,
                                   topic_name)
 
@@ -81,9 +81,14 @@ class Controller(Node):
         diag_rate = declare(self, "diagnostics_rate", 1.0, "diagnostics rate, Hz", check=positive)
         self.realtime_priority = declare_realtime_priority(self)
 
+        from aac_ros.core import tick
         from aac_ros.core.model import TorqueMap
         from aac_ros.core.policy import PolicyTracker
         from aac_ros.core.riccati import ReachWeights, hold_gains
+
+        t_warm = time.perf_counter()
+        tick.warm_up()  # compile / load the per-tick kernels now, not on the first state
+        t_warm = time.perf_counter() - t_warm
 
         self.model = load_model(urdf)
         names = list(self.model.joint_names)
@@ -132,12 +137,15 @@ class Controller(Node):
         self.create_subscription(Float64MultiArray, policy_topic, self._on_policy, LATCHED_QOS)
         self.create_subscription(JointState, state_topic, self._on_state, STATE_QOS)
         self.diag = Diagnostics(self, "aac_ros/controller")
+        # the clock only stamps diagnostics: no callback per /clock message (sim time)
+        self._sim_time = OnDemandSimTime(self)
         steady = steady_clock()
         self._check_period = self.state_timeout / 4.0
         self.create_timer(self._check_period, self._watchdog, clock=steady)
         self.create_timer(1.0 / diag_rate, self._publish_diagnostics, clock=steady)
         self.get_logger().info(f"controlling {n} joints ({', '.join(joints)}); hold gains "
-                               f"K = [{K[0]:.4g}, {K[1]:.4g}, {K[2]:.4g}]")
+                               f"K = [{K[0]:.4g}, {K[1]:.4g}, {K[2]:.4g}]; kernels ready in "
+                               f"{t_warm:.2f} s")
 
     # ---- callbacks --------------------------------------------------------------------------
     def _on_policy(self, msg: Float64MultiArray) -> None:
@@ -150,6 +158,7 @@ class Controller(Node):
             self.bad_policies += 1
             self.last_policy_error = str(exc)
             self.get_logger().error(f"rejected policy message: {exc}")
+            self._sim_time.update()
             self.diag.publish(ERROR, f"bad policy: {exc}", {"bad_policies": self.bad_policies})
             return
         self.policies += 1
@@ -211,7 +220,12 @@ class Controller(Node):
         samples = (self._callback_ns if publish else self._compute_ns)[:k] * 1e-3
         return float(np.median(samples)), float(np.percentile(samples, 99))
 
+    def close(self) -> None:
+        """Destroy the on-demand ``/clock`` reader (called by ``run_node``)."""
+        self._sim_time.destroy()
+
     def _publish_diagnostics(self) -> None:
+        self._sim_time.update()
         med, p99 = self.compute_stats_us()
         cb_med, cb_p99 = self.compute_stats_us(publish=True)
         if self.fault:

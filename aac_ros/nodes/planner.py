@@ -41,9 +41,9 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from aac_ros.core.goal import GoalRejected, validate_goal
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import (ERROR, GOAL_QOS, LATCHED_QOS, OK, STATE_QOS, Diagnostics,
-                                  JointStateView, LatestMessage, declare, load_model,
-                                  non_negative, positive, run_node, set_stamp_ns, stamp_to_ns,
-                                  steady_clock, topic_name)
+                                  JointStateView, LatestMessage, OnDemandSimTime, declare,
+                                  load_model, non_negative, positive, run_node, set_stamp_ns,
+                                  stamp_to_ns, steady_clock, topic_name)
 
 ACK_NAME = "aac_ros/planner/goal"
 
@@ -116,8 +116,10 @@ class Planner(Node):
         self.diag = Diagnostics(self, "aac_ros/planner")
         self._policy_pub = self.create_publisher(Float64MultiArray, policy_topic, LATCHED_QOS)
         self._plan_pub = self.create_publisher(JointTrajectory, plan_topic, LATCHED_QOS)
-        # the state when a goal arrives, not a callback per 1 kHz state (see LatestMessage)
+        # the state when a goal arrives, not a callback per 1 kHz state (see LatestMessage);
+        # likewise /clock in sim time
         self._latest_state = LatestMessage(self, JointState, state_topic, STATE_QOS)
+        self._sim_time = OnDemandSimTime(self)
         self.create_subscription(JointTrajectory, goal_topic, self._on_goal, GOAL_QOS)
         self.create_timer(1.0 / diag_rate, self._publish_diagnostics, clock=steady_clock())
         self.get_logger().info(f"ready: {n} joints, task window {self.window:g} s, p_angle "
@@ -132,6 +134,7 @@ class Planner(Node):
     def _on_goal(self, msg: JointTrajectory) -> None:
         self.plan_id += 1
         goal_id = msg.header.frame_id or f"goal-{self.plan_id}"
+        self._sim_time.update()
         now_ns = self.get_clock().now().nanoseconds
         try:
             if not self._read_state():
@@ -166,26 +169,33 @@ class Planner(Node):
         solution = solve(problem)
         policy = Policy.from_solution(solution, problem.y[:, :, 0], goal.final_target,
                                       self.plan_id, start_ns)
-        data = policy.to_array()
+        layout = "per_joint" if policy.per_joint else "full"  # README "Policy message"
+        data = policy.to_array(layout)
         msg = Float64MultiArray()
         msg.layout.data_offset = policy.header_size
         msg.layout.dim = [MultiArrayDimension(label=lab, size=size, stride=stride)
-                          for lab, size, stride in Policy.layout_dims(policy.n, policy.steps)]
+                          for lab, size, stride in Policy.layout_dims(
+                              policy.n, policy.steps, policy.coefficients(layout))]
         buf = array.array("d")
         buf.frombytes(data.tobytes())
         msg.data = buf
+        t1 = time.perf_counter()
         self._wait_delivered(self._policy_pub)
+        t2 = time.perf_counter()
         self._policy_pub.publish(msg)
-        self.last_solve_ms = (time.perf_counter() - t0) * 1e3
+        t3 = time.perf_counter()
+        self.last_solve_ms = (t1 - t0) * 1e3
         self.accepted += 1
         self.last_result = f"{goal.goal_id}: accepted"
         self.diag.publish_many([Diagnostics.status(ACK_NAME, OK, "accepted", {
             "goal_id": goal.goal_id, "result": "accepted", "plan_id": self.plan_id,
             "start_time": f"{start_ns // 1_000_000_000}.{start_ns % 1_000_000_000:09d}",
             "start_time_ns": str(start_ns), "steps": policy.steps,
-            "solve_ms": self.last_solve_ms})])
+            "solve_ms": self.last_solve_ms, "delivery_wait_ms": (t2 - t1) * 1e3,
+            "publish_ms": (t3 - t2) * 1e3})])
         self.get_logger().info(f"goal {goal.goal_id!r} accepted: plan {self.plan_id}, "
-                               f"{policy.steps} steps, solved in {self.last_solve_ms:.1f} ms")
+                               f"{policy.steps} steps, solved in {self.last_solve_ms:.1f} ms, "
+                               f"published in {(t3 - t1) * 1e3:.1f} ms")
         plan_msg = self._plan_message(solution, x0, goal.goal_id, start_ns)
         self._wait_delivered(self._plan_pub)
         self._plan_pub.publish(plan_msg)
@@ -234,10 +244,12 @@ class Planner(Node):
             "goal_id": goal_id, "result": "rejected", "reason": reason})])
 
     def close(self) -> None:
-        """Destroy the helper node of the latest-state reader (called by ``run_node``)."""
+        """Destroy the helper nodes of the on-demand readers (called by ``run_node``)."""
         self._latest_state.destroy()
+        self._sim_time.destroy()
 
     def _publish_diagnostics(self) -> None:
+        self._sim_time.update()
         self.diag.publish(OK, "ready" if self._read_state() else "waiting for joint states", {
             "accepted": self.accepted, "rejected": self.rejected, "plan_id": self.plan_id,
             "last_solve_ms": self.last_solve_ms, "last_result": self.last_result,

@@ -1,0 +1,98 @@
+r"""Compiled per-tick kernels of the 1 kHz path (the controller's law, one call each).
+
+Each replaces a dozen small numpy operations (≈ 0.5–1 µs apiece, more with cold caches
+between ticks) by one numba call on preallocated buffers; the arithmetic is the same,
+written out in the same order as the numpy reference it replaced, so results agree to the
+last bits (``test/test_policy.py`` and ``test/test_model.py`` check them against that
+reference and against independent computations). Nothing here allocates.
+
+* :func:`track_step` — ``u = w1_k + w2_k x`` with ``x = [θ, θ̄, θ̇]``, then the exact ZOH update
+  of the integral state ``θ̄ ← θ̄ + σ_k (h(θ − ξ_k) + h²/2 θ̇ + h³/6 u)``.
+* :func:`hold_step` — ``u = −K0 (θ − ξ) − K1 θ̄_hold − K2 θ̇``, the same ZOH update of the hold
+  integral, clamped to ``±limit``.
+* :func:`midstep_state` — ``(θ + h/2 θ̇ + h²/8 u, θ̇ + h/2 u)``.
+* :func:`clip_count` — ``τ = clip(raw, lo, hi)`` and the number of clipped joints.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+try:  # numba is a hard dependency; keep the module importable (and correct) without it
+    import numba
+
+    _njit = numba.njit(cache=True, nogil=True, fastmath=False)
+except ImportError:  # pragma: no cover
+    def _njit(f):
+        return f
+
+
+@_njit
+def track_step(w1k: np.ndarray, w2k: np.ndarray, xik: np.ndarray, sigma: float, h: float,
+               q: np.ndarray, v: np.ndarray, x: np.ndarray, u: np.ndarray) -> None:
+    """One tracking tick: fills ``x`` (θ and θ̇ parts) and ``u``; advances θ̄ (``x[n:2n]``)."""
+    n = q.shape[0]
+    m = 3 * n
+    for j in range(n):
+        x[j] = q[j]
+        x[2 * n + j] = v[j]
+    for j in range(n):
+        acc = 0.0
+        for c in range(m):
+            acc += w2k[j, c] * x[c]
+        u[j] = acc + w1k[j]
+    if sigma != 0.0:
+        h2 = 0.5 * h * h
+        h3 = h * h * h / 6.0
+        for j in range(n):
+            e = (q[j] - xik[j]) * h + v[j] * h2 + u[j] * h3
+            x[n + j] += e * sigma
+
+
+@_njit
+def hold_step(K0: float, K1: float, K2: float, h: float, limit: float, q: np.ndarray,
+              v: np.ndarray, target: np.ndarray, integral: np.ndarray, u: np.ndarray) -> None:
+    """One holding tick: ``u`` from the steady-state gains; advances and clamps ``integral``."""
+    n = q.shape[0]
+    h2 = 0.5 * h * h
+    h3 = h * h * h / 6.0
+    for j in range(n):
+        e = q[j] - target[j]
+        uj = e * -K0 - integral[j] * K1 - v[j] * K2
+        u[j] = uj
+        ib = integral[j] + (e * h + v[j] * h2 + uj * h3)
+        integral[j] = min(max(ib, -limit), limit)
+
+
+@_njit
+def midstep_state(h: float, q: np.ndarray, v: np.ndarray, u: np.ndarray, qm: np.ndarray,
+                  vm: np.ndarray) -> None:
+    """``qm = θ + h/2 θ̇ + h²/8 u``, ``vm = θ̇ + h/2 u`` (the ZOH model's mid-step state)."""
+    for j in range(q.shape[0]):
+        qm[j] = (u[j] * (h / 4) + v[j]) * (h / 2) + q[j]
+        vm[j] = u[j] * (h / 2) + v[j]
+
+
+@_njit
+def clip_count(raw: np.ndarray, lo: np.ndarray, hi: np.ndarray, out: np.ndarray) -> int:
+    """``out = clip(raw, lo, hi)``; returns how many entries were outside ``[lo, hi]``."""
+    k = 0
+    for j in range(raw.shape[0]):
+        r = raw[j]
+        if r > hi[j]:
+            out[j] = hi[j]
+            k += 1
+        elif r < lo[j]:
+            out[j] = lo[j]
+            k += 1
+        else:
+            out[j] = r
+    return k
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel once, on tiny inputs."""
+    z = np.zeros(1)
+    track_step(z, np.zeros((1, 3)), z, 1.0, 1e-3, z, z, np.zeros(3), np.zeros(1))
+    hold_step(1.0, 1.0, 1.0, 1e-3, 1.0, z, z, z, np.zeros(1), np.zeros(1))
+    midstep_state(1e-3, z, z, z, np.zeros(1), np.zeros(1))
+    clip_count(z, z - 1.0, z + 1.0, np.zeros(1))
