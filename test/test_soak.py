@@ -70,6 +70,11 @@ def test_bench_loop_json(tmp_path, ros_env):
     assert res["plan_goals_answered"] == 3
     assert 0 < res["planner_reported_solve_median_s"] < res["plan_latency_median_s"] * 1.5 + 1
     assert 0 < res["controller_tick_median_s"] <= res["controller_tick_p99_s"]
+    assert res["controller_tick_median_s"] <= res["controller_callback_median_s"]  # + publish
     assert res["controller_tick_source"].startswith("controller diagnostics")
     assert all(rc == 0 for rc in res["lockstep_exit_codes"].values()), res["lockstep_exit_codes"]
     assert {"settings", "versions", "machine"} <= set(res)
+    stalls = res["machine_scheduling_stalls"]
+    assert stalls["stalls_per_s"] >= 0 and 0 <= stalls["stalled_fraction"] < 1
+    assert res["realtime_priority"] in (0, 50)  # FIFO where permitted (default 50)
+    assert "realtime_on_time_fraction" in res["realtime_baseline_normal_scheduling"]

@@ -19,6 +19,10 @@ Phases (progress on stderr, JSON on stdout and in ``--json FILE``):
    of two DDS deliveries to the probe, measured in a third process (so an upper-bound-ish
    estimate on a loaded machine).
 
+``machine_scheduling_stalls``: before the real-time runs, a 3 s busy loop counts the gaps
+> 1 ms in which this process did not run at all (other work, or the hypervisor taking the
+vCPU away): a bound on how punctual any 1 kHz loop can be on this machine.
+
 Real time runs twice when ``--realtime-priority`` > 0: first with normal scheduling
 (``realtime_baseline_normal_scheduling``), then with sim_arm and controller at that SCHED_FIFO
 priority (the top-level ``realtime_*`` keys; ``realtime_priority`` = what the nodes applied).
@@ -768,6 +772,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     # ---- phase 3: real time --------------------------------------------------------------
     if args.realtime_seconds > 0:
+        from aac_ros.bench.common import scheduling_stalls
+
+        progress("bench loop: machine scheduling stalls (3 s busy loop, no nodes running)")
+        stalls = result["machine_scheduling_stalls"] = scheduling_stalls(3.0)
+        progress(f"bench loop: {stalls['stalls_per_s']:.1f} stalls > 1 ms per second, longest "
+                 f"{stalls['max_stall_s'] * 1e3:.1f} ms")
         runs = [0] + ([args.realtime_priority] if args.realtime_priority > 0 else [])
         for prio in runs:
             rt = _realtime_phase(args, log_dir, env, prio)

@@ -538,6 +538,7 @@ def run_nodes(node_classes: Sequence[Callable[[], Node]], args: Sequence[str] | 
     try:
         for node_cls in node_classes:
             nodes.append(node_cls())
+        freeze_startup_objects()
         executor = make_executor(all(getattr(n, "PREFER_EVENTS_EXECUTOR", False)
                                      for n in nodes))
         for node in nodes:
@@ -582,6 +583,21 @@ def run_nodes(node_classes: Sequence[Callable[[], Node]], args: Sequence[str] | 
                 pass
         rclpy.try_shutdown()
     return code
+
+
+def freeze_startup_objects() -> None:
+    """Move every object alive after start-up out of the garbage collector's reach.
+
+    A node's start-up leaves a few hundred thousand long-lived objects (numpy, scipy,
+    pinocchio, numba, rclpy); each full collection would scan them all, a pause of several
+    milliseconds at some random 1 kHz tick. ``gc.freeze()`` puts them in the permanent
+    generation (they are never freed anyway); the collector keeps working on what the
+    running node allocates.
+    """
+    import gc
+
+    gc.collect()
+    gc.freeze()
 
 
 def quiet_python_signal_handlers() -> None:

@@ -18,7 +18,8 @@ Modes (parameter ``mode``):
     ``lockstep_timeout`` (wall, steady clock) the same state is re-published (counted as
     ``republished``) — this is also how the loop starts once the controller has connected.
 ``realtime``
-    A 1 kHz steady-clock timer (this node then uses neither sim time nor ``/clock``; stamps
+    A 1 kHz steady-clock loop in its own thread on absolute deadlines (:class:`_FixedRateLoop`;
+    this node then uses neither sim time nor ``/clock``; stamps
     are the node's ROS clock). Each tick applies the latest command (zero-order hold), steps
     and publishes. A tick whose command is not the answer to the previous state is counted as
     late (an older answer arrived) or missing (none). Until the first command, and when no
@@ -30,6 +31,7 @@ Modes (parameter ``mode``):
 """
 from __future__ import annotations
 
+import threading
 import time
 from typing import Any
 
@@ -163,7 +165,9 @@ class SimArm(Node):
             self._clock_pub = None
             self._timeout_ticks = max(1, int(round(self.command_timeout / self.dt)))
             self._last_tick_wall = 0.0
-            self._timer = self.create_timer(self.dt, self._realtime_tick, clock=self._steady)
+            self._timer = _FixedRateLoop(self._realtime_tick, int(round(self.dt * 1e9)),
+                                         self.context)
+            self._timer.start()
         self._diag_timer = self.create_timer(1.0 / diag_rate, self._publish_diagnostics,
                                              clock=self._steady)
         self.get_logger().info(
@@ -219,6 +223,12 @@ class SimArm(Node):
         wait = self._next_ns - now
         if wait > 0:
             time.sleep(wait * 1e-9)
+
+    def close(self) -> None:
+        """Stop the real-time loop thread (called by ``run_node``)."""
+        if self.mode == "realtime":
+            self._timer.cancel()
+            self._timer.join(1.0)
 
     def _lockstep_watchdog(self) -> None:
         if self.ticks == self._steps_seen:  # no step since the last check: re-publish
@@ -296,6 +306,42 @@ class SimArm(Node):
             "realtime_priority": self.realtime_priority,
         }
         self.diag.publish(level, message, values)
+
+
+class _FixedRateLoop(threading.Thread):
+    """Calls ``tick`` every ``period_ns`` on absolute steady-clock deadlines (real-time mode).
+
+    As ros2_control's control loop does (``next += period; sleep_until(next)``), and unlike
+    a ROS timer, lateness does not accumulate into the rate: a 1 ms rclpy timer here ran at
+    ~920 Hz because each period started when the previous callback had been *run*. A tick
+    more than one period late is skipped (the next deadline in the future is used; the tick
+    body counts the gap as an overrun). The thread inherits the process's scheduling (see
+    ``realtime_priority``); it stops with :meth:`cancel` or when the context shuts down.
+    """
+
+    def __init__(self, tick, period_ns: int, context) -> None:
+        super().__init__(name="sim_arm_realtime_loop", daemon=True)
+        self._tick, self._period, self._context = tick, int(period_ns), context
+        self._stop_event = threading.Event()
+
+    def cancel(self) -> None:
+        """Stop after the current tick (what ``Timer.cancel`` does for the lockstep timer)."""
+        self._stop_event.set()
+
+    def run(self) -> None:
+        period = self._period
+        deadline = time.monotonic_ns() + period
+        while not self._stop_event.is_set() and self._context.ok():
+            wait = deadline - time.monotonic_ns()
+            if wait > 0:
+                time.sleep(wait * 1e-9)
+            if self._stop_event.is_set() or not self._context.ok():
+                break
+            self._tick()
+            deadline += period
+            late = time.monotonic_ns() - deadline
+            if late > period:  # more than a whole period behind: skip, do not burst
+                deadline += (late // period) * period
 
 
 def main(args: list[str] | None = None) -> int:
