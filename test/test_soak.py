@@ -65,6 +65,8 @@ def test_bench_loop_json(tmp_path, ros_env):
     assert abs(res["lockstep_realtime_factor"] * 1000 - res["lockstep_steps_per_s"]) < 1e-6 * \
         res["lockstep_steps_per_s"] + 1  # 1 ms steps: steps/s = 1000 x real-time factor
     assert 0.0 <= res["realtime_on_time_fraction"] <= 1.0
+    assert 0.0 <= res["realtime_answered_before_next_tick_fraction"] <= 1.0
+    assert 0 < res["realtime_sim_latency_median_s"] <= res["realtime_sim_latency_p99_s"]
     assert res["realtime_counts"]["ticks"] > 500
     assert 0 < res["realtime_latency_median_s"] <= res["realtime_latency_p99_s"]
     assert res["plan_goals_answered"] == 3

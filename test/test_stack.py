@@ -250,6 +250,9 @@ def test_realtime_loop_runs_and_counts(ros_env, python):
         # after their tick (so at most one per missing tick, plus the one in flight)
         missing, late = int(v["missing_commands"]), int(v["late_commands"])
         assert 0 <= missing <= ticks and 0 <= late <= missing + 1, v
+        # answers within dt of their state, timed by the sim: never more than the answered ones
+        assert 0 < int(v["answered_within_dt"]) <= ticks - missing + 1, v
+        assert 0 < float(v["latency_median_us"]) <= float(v["latency_p99_us"]), v
         print("realtime sim diagnostics:", v)
         # SCHED_FIFO where this machine permits it (root / CAP_SYS_NICE), else a warning and 0
         assert int(v["realtime_priority"]) == (20 if _fifo_permitted(python) else 0), v

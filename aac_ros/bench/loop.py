@@ -11,9 +11,13 @@ Phases (progress on stderr, JSON on stdout and in ``--json FILE``):
    its ``/aac/policy`` message (includes DDS transport of the goal and of the policy array);
    the planner's own solve time is added when its acknowledgement reports one.
 3. **real time** — sim_arm (realtime, 1 kHz steady clock) + controller for
-   ``--realtime-seconds``. ``realtime_on_time_fraction`` = 1 − missing/ticks from the sim's
-   diagnostics (a tick is *missing* when the command answering the previous state had not
-   arrived by the next 1 ms tick). ``realtime_latency_*`` = wall time between a probe
+   ``--realtime-seconds``. ``realtime_on_time_fraction`` = the fraction of ticks whose command
+   arrived within 1 ms (dt) of the state it answers, timed by the sim itself (state publish →
+   matching command received, steady clock; ``answered_within_dt`` / ``ticks`` of its
+   diagnostics; ``realtime_sim_latency_*`` = median/p99 of those latencies over the sim's last
+   4096 answers). ``realtime_answered_before_next_tick_fraction`` = 1 − missing/ticks, the
+   stricter count of the sim's loop (after a late tick the next one comes less than 1 ms
+   later). ``realtime_latency_*`` = wall time between a probe
    subscriber receiving a state and receiving the command that answers it (matched by the
    stamp key in ``layout.data_offset``): the controller's response time plus the difference
    of two DDS deliveries to the probe, measured in a third process (so an upper-bound-ish
@@ -25,7 +29,9 @@ vCPU away): a bound on how punctual any 1 kHz loop can be on this machine.
 
 Real time runs twice when ``--realtime-priority`` > 0: first with normal scheduling
 (``realtime_baseline_normal_scheduling``), then with sim_arm and controller at that SCHED_FIFO
-priority (the top-level ``realtime_*`` keys; ``realtime_priority`` = what the nodes applied).
+priority and pinned to one CPU each (``--cpu-affinity``, default 0 and 1) — the deployment
+ros2_control recommends — in the top-level ``realtime_*`` keys (``realtime_priority`` and
+``realtime_cpu_affinity`` = what the nodes applied).
 
 ``controller_tick_*``: the controller's compute time per tick — state message in hand to the
 command ready: read the state, the policy law, the torque map — from its diagnostics when it
@@ -675,6 +681,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                          "(their realtime_priority parameter, as ros2_control's "
                          "thread_priority); the same run with normal scheduling is measured "
                          "first as the baseline; 0 = only normal scheduling")
+    ap.add_argument("--cpu-affinity", default="auto", metavar="SIM,CONTROLLER",
+                    help="with --realtime-priority: the CPU of sim_arm and of the controller "
+                         "(their cpu_affinity parameter, as ros2_control's); 'none' = no "
+                         "pinning; 'auto' (default) = the first two CPUs if there are two")
     ap.add_argument("--goals", type=int, default=20, help="goals for the planner latency")
     ap.add_argument("--flight", type=float, default=1.0, help="goal time of each goal, s")
     ap.add_argument("--seed", type=int, default=0)
@@ -688,6 +698,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         raise UserError("--lockstep-seconds must be > 0, --realtime-seconds >= 0, --goals >= 1, "
                         "--realtime-priority 0-99")
+    pin = _parse_affinity(args.cpu_affinity)
     domain = isolate_domain()
     log_dir = Path(args.log_dir or tempfile.mkdtemp(prefix="aac_ros_bench_loop_"))
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -699,11 +710,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "lockstep_seconds": args.lockstep_seconds, "realtime_seconds": args.realtime_seconds,
         "goals": args.goals, "flight_s": args.flight, "seed": args.seed, "dof": model.n,
         "realtime_priority": args.realtime_priority,
+        "realtime_cpu_affinity": {"sim_arm": pin[0], "controller": pin[1]} if pin else None,
         "dt_s": 1e-3, "executor": os.environ.get("AAC_ROS_EXECUTOR", "node default"),
         "ros_domain_id": domain}}
     result["sources"] = {
         "lockstep_steps_per_s": "sim_arm /diagnostics 'ticks' over wall time",
-        "realtime_on_time_fraction": "sim_arm /diagnostics: 1 - missing_commands/ticks",
+        "realtime_on_time_fraction": "sim_arm /diagnostics: answered_within_dt / ticks",
         "realtime_latency": "probe subscriber: state receipt -> matching command receipt",
         "plan_latency": "probe: goal publish -> /aac/policy receipt"}
 
@@ -780,7 +792,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                  f"{stalls['max_stall_s'] * 1e3:.1f} ms")
         runs = [0] + ([args.realtime_priority] if args.realtime_priority > 0 else [])
         for prio in runs:
-            rt = _realtime_phase(args, log_dir, env, prio)
+            rt = _realtime_phase(args, log_dir, env, prio, pin if prio else None)
             if prio == runs[-1]:
                 result.update(rt)
             else:
@@ -814,16 +826,41 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def _parse_affinity(text: str) -> tuple[int, int] | None:
+    """``"0,1"`` → (0, 1); ``"auto"`` → the first two CPUs (None with one); ``"none"`` →
+    None; UserError otherwise or for a CPU this process may not use."""
+    from aac_ros.errors import UserError
+
+    available = os.sched_getaffinity(0)
+    if text.strip().lower() == "auto":
+        cpus = sorted(available)
+        return (cpus[0], cpus[1]) if len(cpus) >= 2 else None
+    if text.strip().lower() == "none":
+        return None
+    try:
+        sim, ctrl = (int(x) for x in text.split(","))
+    except ValueError:
+        raise UserError(f"--cpu-affinity: expected SIM,CONTROLLER CPU ids, auto or none, "
+                        f"got {text!r}")
+    if sim not in available or ctrl not in available:
+        raise UserError(f"--cpu-affinity {text}: this machine has CPUs {sorted(available)}")
+    return sim, ctrl
+
+
 def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
-                    priority: int) -> dict[str, Any]:
+                    priority: int, pin: tuple[int, int] | None = None) -> dict[str, Any]:
     """sim_arm (realtime, 1 kHz) + controller for ``--realtime-seconds``; the real-time keys.
 
     ``priority`` > 0 runs both nodes with ``realtime_priority`` (SCHED_FIFO for all their
-    threads); 0 = normal scheduling.
+    threads); 0 = normal scheduling. ``pin`` = (sim CPU, controller CPU) for ``cpu_affinity``.
     """
     from aac_ros.bench.common import progress
 
     what = f"SCHED_FIFO {priority}" if priority else "normal scheduling"
+    if pin:
+        what += f", sim_arm on CPU {pin[0]}, controller on CPU {pin[1]}"
+    sim_extra = {"cpu_affinity": [pin[0]]} if pin else {}
+    ctrl_extra = {"cpu_affinity": [pin[1]]} if pin else {}
     progress(f"bench loop: real time 1 kHz for {args.realtime_seconds:g} s (sim_arm + "
              f"controller, {what})")
     probe = Probe("aac_bench_probe_rt", joint_states=True, commands=True, policies=False,
@@ -831,10 +868,11 @@ def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
     procs = []
     tag = f"realtime.prio{priority}"
     try:
-        procs.append(NodeProcess("sim_arm", {"mode": "realtime", "realtime_priority": priority},
+        procs.append(NodeProcess("sim_arm", {"mode": "realtime", "realtime_priority": priority,
+                                             **sim_extra},
                                  log_dir=log_dir, env=env, label=f"sim_arm.{tag}"))
         procs.append(NodeProcess("controller", {"use_sim_time": False,
-                                                "realtime_priority": priority},
+                                                "realtime_priority": priority, **ctrl_extra},
                                  log_dir=log_dir, env=env, label=f"controller.{tag}"))
         first = _wait_diag(probe, "sim_arm", args.startup_timeout, since=time.perf_counter(),
                            pred=lambda st: _sim_ticks(st) > 0)
@@ -854,13 +892,20 @@ def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
         probe.close()
     d = {k: (_status_number(last, k) or 0.0) - (_status_number(first, k) or 0.0)
          for k in ("ticks", "missing_commands", "late_commands", "overruns",
-                   "safe_action_ticks")}
+                   "safe_action_ticks", "answered_within_dt")}
     wall = last.wall - first.wall
     ticks = max(d["ticks"], 1.0)
     applied = _status_number(last, "realtime_priority")
+    sim_med, sim_p99 = (_status_number(last, k) for k in ("latency_median_us", "latency_p99_us"))
     out: dict[str, Any] = {
         "realtime_priority": int(applied) if applied is not None else 0,
-        "realtime_on_time_fraction": 1.0 - d["missing_commands"] / ticks,
+        "realtime_cpu_affinity": {
+            "sim_arm": last.values.get("cpu_affinity", "all"),
+            "controller": (ctrl.values.get("cpu_affinity", "all") if ctrl else None)},
+        "realtime_on_time_fraction": d["answered_within_dt"] / ticks,
+        "realtime_answered_before_next_tick_fraction": 1.0 - d["missing_commands"] / ticks,
+        "realtime_sim_latency_median_s": sim_med * 1e-6 if sim_med is not None else None,
+        "realtime_sim_latency_p99_s": sim_p99 * 1e-6 if sim_p99 is not None else None,
         "realtime_tick_rate_hz": d["ticks"] / wall,
         "realtime_counts": {**d, "wall_s": wall},
         "realtime_latency_median_s": percentile(lats, 50),

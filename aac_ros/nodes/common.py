@@ -91,6 +91,11 @@ def stamp_key(stamp: Any) -> int:
     return ((int(stamp.sec) * 1_000_000 + int(stamp.nanosec) // 1000) & 0xFFFFFFFF)
 
 
+def stamp_key_ns(t_ns: int) -> int:
+    """:func:`stamp_key` of a stamp given in integer nanoseconds (µs modulo 2³²)."""
+    return (int(t_ns) // 1000) & 0xFFFFFFFF
+
+
 def set_stamp_ns(stamp: Any, t_ns: int) -> None:
     """Write integer nanoseconds into a ``builtin_interfaces/Time`` in place."""
     stamp.sec, stamp.nanosec = divmod(int(t_ns), 1_000_000_000)
@@ -459,6 +464,32 @@ def declare_realtime_priority(node: Node) -> int:
         return 0
     node.get_logger().info(f"SCHED_FIFO priority {priority} for all threads")
     return priority
+
+
+def declare_cpu_affinity(node: Node) -> list[int]:
+    """Declare ``cpu_affinity`` and pin every thread of the process to those CPUs.
+
+    As ros2_control's ``cpu_affinity``: keeping the 1 kHz loop on its own core keeps its
+    caches warm between ticks. ``[]`` (default) = no pinning. A CPU that does not exist is a
+    parameter error; a refused call is a warning. Returns the CPUs in effect ([] = all).
+    """
+    cpus = declare(node, "cpu_affinity", [], "CPUs (ids) for all threads of this process, as "
+                   "ros2_control's cpu_affinity; [] = no pinning", kind=list, item=int,
+                   read_only=True)
+    if not cpus:
+        return []
+    available = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    bad = [c for c in cpus if c not in available]
+    if bad:
+        raise UserError(f"{node.get_name()}: parameter 'cpu_affinity': CPUs {bad} are not "
+                        f"available (this process may use {available})")
+    try:
+        for tid in (int(t) for t in os.listdir("/proc/self/task")):
+            os.sched_setaffinity(tid, cpus)
+    except OSError as exc:
+        node.get_logger().warning(f"cpu_affinity {cpus} not applied ({exc.strerror})")
+        return []
+    return list(cpus)
 
 
 def set_process_realtime_priority(priority: int) -> str | None:

@@ -29,15 +29,17 @@ import time
 
 import numpy as np
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
+from aac_ros.cdr import JointStateDecoder
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import (ERROR, LATCHED_QOS, OK, STATE_PUB_QOS, STATE_QOS, WARN,
                                   Diagnostics, JointStateView, OnDemandSimTime, declare,
-                                  declare_realtime_priority, load_model, non_negative,
-                                  positive, run_node, stamp_key, stamp_to_ns, steady_clock,
-                                  topic_name)
+                                  declare_cpu_affinity, declare_realtime_priority, load_model,
+                                  non_negative, positive, run_node, stamp_key_ns, stamp_to_ns,
+                                  steady_clock, topic_name)
 
 RING = 4096  # compute-time samples kept for the statistics
 
@@ -80,6 +82,7 @@ class Controller(Node):
                                "(transient local)", check=topic_name)
         diag_rate = declare(self, "diagnostics_rate", 1.0, "diagnostics rate, Hz", check=positive)
         self.realtime_priority = declare_realtime_priority(self)
+        self.cpu_affinity = declare_cpu_affinity(self)
 
         from aac_ros.core import tick
         from aac_ros.core.model import TorqueMap
@@ -114,8 +117,11 @@ class Controller(Node):
                                 midstep_dt=dt if midstep else 0.0)
 
         # Preallocated per-tick state.
-        self._state = JointStateView(self.model.joint_names)  # URDF order
-        self._q, self._v = self._state.q, self._state.v
+        # /joint_states are read from their CDR bytes (aac_ros.cdr), in URDF order; the
+        # regular deserialiser + JointStateView is the fallback for anything else
+        self._decoder = JointStateDecoder(self.model.joint_names)
+        self._state = JointStateView(self.model.joint_names)
+        self._q, self._v = self._decoder.q, self._decoder.v
         self._cmd = Float64MultiArray()
         self._cmd.layout.dim = [MultiArrayDimension(label="joint", size=n, stride=n)]
         self._cmd.data = [0.0] * n
@@ -135,7 +141,7 @@ class Controller(Node):
 
         self._cmd_pub = self.create_publisher(Float64MultiArray, cmd_topic, STATE_PUB_QOS)
         self.create_subscription(Float64MultiArray, policy_topic, self._on_policy, LATCHED_QOS)
-        self.create_subscription(JointState, state_topic, self._on_state, STATE_QOS)
+        self.create_subscription(JointState, state_topic, self._on_state, STATE_QOS, raw=True)
         self.diag = Diagnostics(self, "aac_ros/controller")
         # the clock only stamps diagnostics: no callback per /clock message (sim time)
         self._sim_time = OnDemandSimTime(self)
@@ -166,22 +172,20 @@ class Controller(Node):
         self.get_logger().info(f"plan {policy.plan_id}: {policy.steps} steps from "
                                f"t = {policy.start_time:.3f} s")
 
-    def _on_state(self, msg: JointState) -> None:
+    def _on_state(self, data: bytes) -> None:
         t0 = time.perf_counter_ns()
-        t_ns = stamp_to_ns(msg.header.stamp)
+        dec = self._decoder
+        if not dec.decode(data) and not self._decode_slowly(data):
+            return
+        t_ns = dec.stamp_ns
         if t_ns == self._last_stamp_ns:  # re-published state: same answer again
             self.republished_states += 1
             self._cmd_pub.publish(self._cmd)
             return
-        if not self._state.read(msg):
-            if self._state.bad == 1:
-                self.get_logger().error(f"unusable joint states (need {self.model.joint_names},"
-                                        f" matching lengths), got names {list(msg.name)}")
-            return
         u = self.tracker.acceleration(t_ns, self._q, self._v)
         tau = self.torque(self._q, self._v, u)
         np.take(tau, self._cmd_order, out=self._cmd_view)
-        self._cmd.layout.data_offset = stamp_key(msg.header.stamp)
+        self._cmd.layout.data_offset = stamp_key_ns(t_ns)
         t1 = time.perf_counter_ns()
         self._cmd_pub.publish(self._cmd)
         self._last_stamp_ns = t_ns
@@ -189,6 +193,26 @@ class Controller(Node):
         self._compute_ns[slot] = t1 - t0
         self._callback_ns[slot] = time.perf_counter_ns() - t0
         self.ticks += 1
+
+    def _decode_slowly(self, data: bytes) -> bool:
+        """The regular deserialiser, for what the CDR fast path refuses (e.g. big-endian)."""
+        try:
+            msg = deserialize_message(data, JointState)
+        except Exception:  # noqa: BLE001 - rclpy raises assorted errors on bad bytes
+            msg = None
+        if msg is None or not self._state.read(msg):
+            if msg is None:
+                self._state.bad += 1
+            if self._state.bad == 1:
+                names = list(msg.name) if msg is not None else "(undecodable bytes)"
+                self.get_logger().error(f"unusable joint states (need {self.model.joint_names},"
+                                        f" matching lengths), got names {names}")
+            return False
+        dec = self._decoder
+        np.copyto(dec.q, self._state.q)
+        np.copyto(dec.v, self._state.v)
+        dec.stamp_ns = stamp_to_ns(msg.header.stamp)
+        return True
 
     def _watchdog(self) -> None:
         if self.ticks != self._ticks_at_check:
@@ -245,6 +269,7 @@ class Controller(Node):
             "compute_median_us": med, "compute_p99_us": p99,
             "callback_median_us": cb_med, "callback_p99_us": cb_p99,
             "realtime_priority": self.realtime_priority,
+            "cpu_affinity": ",".join(map(str, self.cpu_affinity)) or "all",
             "policies": self.policies, "bad_policies": self.bad_policies,
             "republished_states": self.republished_states, "bad_states": self._state.bad,
         })

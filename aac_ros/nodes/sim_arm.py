@@ -37,15 +37,20 @@ from typing import Any
 
 import numpy as np
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from aac_ros.cdr import Float64ArrayDecoder
 from aac_ros.errors import UserError
-from aac_ros.nodes.common import (ERROR, OK, STATE_PUB_QOS, STATE_QOS, WARN,
-                                  Diagnostics, declare, declare_realtime_priority, load_model,
-                                  non_negative, one_of, positive,
-                                  run_node, set_stamp_ns, stamp_key, steady_clock, topic_name)
+from aac_ros.nodes.common import (ERROR, OK, STATE_PUB_QOS, STATE_QOS, WARN, Diagnostics, declare,
+                                  declare_cpu_affinity, declare_realtime_priority, load_model,
+                                  non_negative, one_of, positive, run_node, set_stamp_ns,
+                                  stamp_key, steady_clock, topic_name)
+
+
+LATENCY_RING = 4096  # realtime: state → command latencies kept for the statistics
 
 
 class SimArm(Node):
@@ -95,6 +100,7 @@ class SimArm(Node):
                             "subscribed torques (Float64MultiArray)", check=topic_name)
         diag_rate = declare(self, "diagnostics_rate", 1.0, "diagnostics rate, Hz", check=positive)
         self.realtime_priority = declare_realtime_priority(self)
+        self.cpu_affinity = declare_cpu_affinity(self)
 
         self.model = load_model(urdf)
         n = self.n = self.model.n
@@ -139,12 +145,18 @@ class SimArm(Node):
         self.safe_active = False
         self.diverged = ""
         self._answered = False        # realtime: the last published state got its command
+        self._published_ns = 0        # realtime: steady time the last state was published
+        self._latency_ns = np.zeros(LATENCY_RING, dtype=np.int64)
+        self._answers = 0             # realtime: states answered by their own command
+        self.answered_within_dt = 0   # ... within dt of the state's publication
         self._last_command_tick = -1  # realtime: tick of the last valid command (on time or late)
         self._steps_seen = 0
 
         self._state_pub = self.create_publisher(JointState, state_topic, STATE_PUB_QOS)
+        # commands are read from their CDR bytes (aac_ros.cdr; deserialiser as the fallback)
+        self._cmd_decoder = Float64ArrayDecoder(n)
         self._cmd_sub = self.create_subscription(Float64MultiArray, cmd_topic, self._on_command,
-                                                 STATE_QOS)
+                                                 STATE_QOS, raw=True)
         self.diag = Diagnostics(self, "aac_ros/sim_arm")
         self._steady = steady_clock()
         self._wall0 = time.perf_counter()
@@ -188,22 +200,29 @@ class SimArm(Node):
         self._eff[:] = self.sim.last_tau
         self._waiting_key = stamp_key(js.header.stamp)
         self._state_pub.publish(js)
+        self._published_ns = time.monotonic_ns()  # realtime: state → command latency
 
     # ---- commands ---------------------------------------------------------------------------
-    def _on_command(self, msg: Float64MultiArray) -> None:
-        data = msg.data
-        if len(data) != self.n:
+    def _on_command(self, raw: bytes) -> None:
+        dec = self._cmd_decoder
+        if not dec.decode(raw) and not self._decode_slowly(raw):
             self.bad_commands += 1
             return
-        if msg.layout.data_offset != self._waiting_key:
+        if dec.data_offset != self._waiting_key:
             if self.mode == "lockstep":  # an answer to another state: ignore
                 self.stale_commands += 1
                 return
             self.late_commands += 1  # realtime: an answer to an older state; still the latest
         else:
+            if not self._answered and self.mode == "realtime":
+                latency = time.monotonic_ns() - self._published_ns
+                self._latency_ns[self._answers % LATENCY_RING] = latency
+                self._answers += 1
+                if latency <= self._dt_ns:
+                    self.answered_within_dt += 1
             self._answered = True
         self._last_command_tick = self.ticks  # any valid command: the controller is alive
-        self._tau[:] = data
+        self._tau[:] = dec.data
         if self.mode == "lockstep":
             self._waiting_key = -1
             if not self._step():
@@ -213,6 +232,18 @@ class SimArm(Node):
             if self._pace_ns:
                 self._pace()
             self._publish_state()
+
+    def _decode_slowly(self, raw: bytes) -> bool:
+        """The regular deserialiser, for what the CDR fast path refuses (e.g. big-endian)."""
+        try:
+            msg = deserialize_message(raw, Float64MultiArray)
+        except Exception:  # noqa: BLE001 - rclpy raises assorted errors on bad bytes
+            return False
+        if len(msg.data) != self.n:
+            return False
+        self._cmd_decoder.data[:] = msg.data
+        self._cmd_decoder.data_offset = int(msg.layout.data_offset)
+        return True
 
     def _pace(self) -> None:
         """Hold the lockstep loop to ``lockstep_max_rate`` (sleeps; lockstep only)."""
@@ -281,6 +312,11 @@ class SimArm(Node):
 
     # ---- diagnostics ------------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
+        k = min(self._answers, LATENCY_RING)
+        lat_med = lat_p99 = float("nan")
+        if k:
+            lat = self._latency_ns[:k] * 1e-3
+            lat_med, lat_p99 = float(np.median(lat)), float(np.percentile(lat, 99))
         wall = time.perf_counter()
         rate = (self.ticks - self._ticks0) / max(wall - self._wall0, 1e-9)
         self._wall0, self._ticks0 = wall, self.ticks
@@ -303,7 +339,10 @@ class SimArm(Node):
             "bad_commands": self.bad_commands, "late_commands": self.late_commands,
             "missing_commands": self.missing_commands, "overruns": self.overruns,
             "safe_action": self.safe_active, "safe_action_ticks": self.safe_ticks,
+            "answered_within_dt": self.answered_within_dt,
+            "latency_median_us": lat_med, "latency_p99_us": lat_p99,
             "realtime_priority": self.realtime_priority,
+            "cpu_affinity": ",".join(map(str, self.cpu_affinity)) or "all",
         }
         self.diag.publish(level, message, values)
 

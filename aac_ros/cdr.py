@@ -1,0 +1,191 @@
+r"""Decoders of the two 1 kHz messages straight from their CDR bytes (no rclpy, no allocation).
+
+The controller receives ``sensor_msgs/JointState`` and the simulator
+``std_msgs/Float64MultiArray`` a thousand times a second. rclpy turns each into a Python
+message object first (lists, ``array.array`` fields: tens of µs per message on this machine);
+the nodes only need a stamp, a command key and one or two float arrays. With a raw
+subscription (``raw=True``, the bytes DDS delivered) these decoders read exactly those, in
+place, into preallocated numpy arrays.
+
+Encoding: plain CDR as ROS 2 sends it (encapsulation ``00 01`` = little-endian CDR, XCDR1),
+primitives aligned to their size counted from the first byte after the 4-byte encapsulation
+header, strings as ``uint32 length (with the NUL)`` + bytes, sequences as ``uint32 count`` +
+elements. The variable part before the float arrays (frame id, joint names; MultiArray
+dimensions) is parsed once and then only compared byte for byte; any change re-parses.
+Anything else (big-endian, truncated, other lengths) is refused (``decode`` returns False)
+and the caller falls back to the regular deserialiser. ``test/test_cdr.py`` checks the decoders
+against ``rclpy.serialization.serialize_message`` output.
+"""
+from __future__ import annotations
+
+import struct
+from collections.abc import Sequence
+
+import numpy as np
+
+_U32 = struct.Struct("<I")
+_STAMP = struct.Struct("<iI")
+_PAYLOAD = 4  # encapsulation header; CDR alignment is relative to the byte after it
+
+
+def _align(offset: int, size: int) -> int:
+    """``offset`` rounded up to a multiple of ``size`` counted from the payload start."""
+    rel = offset - _PAYLOAD
+    return _PAYLOAD + (rel + size - 1) // size * size
+
+
+def _string(data: bytes, o: int) -> tuple[str, int]:
+    """A CDR string at ``o`` (aligned to 4): (text, offset after it)."""
+    o = _align(o, 4)
+    (length,) = _U32.unpack_from(data, o)
+    start = o + 4
+    if length == 0 or start + length > len(data):
+        raise ValueError("bad string")
+    return data[start:start + length - 1].decode("utf-8"), start + length
+
+
+def _little_endian_cdr(data: bytes) -> bool:
+    return len(data) >= 8 and data[0] == 0 and data[1] == 1
+
+
+class JointStateDecoder:
+    """``sensor_msgs/JointState`` CDR → stamp and positions/velocities in a fixed joint order.
+
+    Parameters
+    ----------
+    joint_names
+        The order of :attr:`q` and :attr:`v` (rad, rad/s); every name must be in the message.
+
+    Attributes
+    ----------
+    q, v : ndarray
+        Filled in place by :meth:`decode`.
+    sec, nanosec, stamp_ns : int
+        ``header.stamp`` of the last decoded message.
+    names : list of str
+        The message's joint names (as last parsed).
+    """
+
+    def __init__(self, joint_names: Sequence[str]) -> None:
+        self.joint_names = list(joint_names)
+        n = len(self.joint_names)
+        self.q = np.zeros(n)
+        self.v = np.zeros(n)
+        self.sec = self.nanosec = 0
+        self.stamp_ns = -1
+        self.names: list[str] = []
+        self._prefix: bytes | None = None  # frame id + names + position count, as bytes
+        self._size = 0
+        self._m = 0
+        self._pos = self._vel = self._vel_count = 0
+        self._index = np.zeros(n, dtype=np.intp)
+
+    def decode(self, data: bytes) -> bool:
+        """Read stamp, θ and θ̇ from ``data``; False if the bytes are not a usable JointState
+        (then nothing is changed)."""
+        prefix = self._prefix
+        if (prefix is None or len(data) != self._size or data[1] != 1 or data[0] != 0
+                or data[12:12 + len(prefix)] != prefix
+                or _U32.unpack_from(data, self._vel_count)[0] != self._m):
+            if not self._parse(data):
+                return False
+        self.sec, self.nanosec = _STAMP.unpack_from(data, 4)
+        self.stamp_ns = self.sec * 1_000_000_000 + self.nanosec
+        m = self._m
+        np.take(np.frombuffer(data, np.float64, m, self._pos), self._index, out=self.q)
+        np.take(np.frombuffer(data, np.float64, m, self._vel), self._index, out=self.v)
+        return True
+
+    def _parse(self, data: bytes) -> bool:
+        if not _little_endian_cdr(data) or len(data) < 16:
+            return False
+        try:
+            _, o = _string(data, 12)                       # header.frame_id
+            o = _align(o, 4)
+            (count,) = _U32.unpack_from(data, o)
+            o += 4
+            names = []
+            for _ in range(count):
+                name, o = _string(data, o)
+                names.append(name)
+            o = _align(o, 4)
+            (n_pos,) = _U32.unpack_from(data, o)
+            prefix_end = o + 4
+            pos = _align(prefix_end, 8) if n_pos else prefix_end
+            o = _align(pos + 8 * n_pos, 4)
+            vel_count = o
+            (n_vel,) = _U32.unpack_from(data, o)
+            vel = _align(o + 4, 8) if n_vel else o + 4
+            o = _align(vel + 8 * n_vel, 4)
+            (n_eff,) = _U32.unpack_from(data, o)
+            end = (_align(o + 4, 8) if n_eff else o + 4) + 8 * n_eff
+        except (struct.error, ValueError, UnicodeDecodeError):
+            return False
+        # rclpy's serialize_message pads the end to a multiple of 4/8; DDS-delivered bytes not
+        if not 0 <= len(data) - end < 8 or n_pos != count or n_vel != count:
+            return False
+        try:
+            index = [names.index(j) for j in self.joint_names]
+        except ValueError:
+            return False
+        self.names = names
+        self._index[:] = index
+        self._m = count
+        self._pos, self._vel, self._vel_count = pos, vel, vel_count
+        self._size = len(data)
+        self._prefix = bytes(data[12:prefix_end])
+        return True
+
+
+class Float64ArrayDecoder:
+    """``std_msgs/Float64MultiArray`` CDR → ``layout.data_offset`` and ``data`` (length n).
+
+    Attributes
+    ----------
+    data : ndarray, shape (n,)
+        Filled in place by :meth:`decode`.
+    data_offset : int
+        ``layout.data_offset`` of the last decoded message.
+    """
+
+    def __init__(self, n: int) -> None:
+        self.n = int(n)
+        self.data = np.zeros(self.n)
+        self.data_offset = 0
+        self._prefix: bytes | None = None  # the layout dimensions, as bytes
+        self._size = 0
+        self._offset_at = self._data_at = 0
+
+    def decode(self, data: bytes) -> bool:
+        """Read ``data_offset`` and the values; False if not a MultiArray of ``n`` doubles."""
+        prefix = self._prefix
+        if (prefix is None or len(data) != self._size or data[1] != 1 or data[0] != 0
+                or data[4:4 + len(prefix)] != prefix
+                or _U32.unpack_from(data, self._offset_at + 4)[0] != self.n):
+            if not self._parse(data):
+                return False
+        (self.data_offset,) = _U32.unpack_from(data, self._offset_at)
+        self.data[:] = np.frombuffer(data, np.float64, self.n, self._data_at)
+        return True
+
+    def _parse(self, data: bytes) -> bool:
+        if not _little_endian_cdr(data):
+            return False
+        try:
+            (n_dim,) = _U32.unpack_from(data, 4)
+            o = 8
+            for _ in range(n_dim):
+                _, o = _string(data, o)                    # label
+                o = _align(o, 4) + 8                       # size, stride
+            offset_at = _align(o, 4)
+            count_at = offset_at + 4
+            (count,) = _U32.unpack_from(data, count_at)
+            data_at = _align(count_at + 4, 8) if count else count_at + 4
+        except (struct.error, ValueError, UnicodeDecodeError):
+            return False
+        if count != self.n or not 0 <= len(data) - (data_at + 8 * count) < 8:
+            return False
+        self._offset_at, self._data_at = offset_at, data_at
+        self._size = len(data)
+        self._prefix = bytes(data[4:offset_at])
+        return True

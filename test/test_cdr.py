@@ -1,0 +1,74 @@
+"""The raw CDR decoders (aac_ros/cdr.py) against rclpy's own serialisation of real messages."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from rclpy.serialization import serialize_message
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+from aac_ros.cdr import Float64ArrayDecoder, JointStateDecoder
+
+
+def _joint_state(names, frame="", sec=12, nsec=345_678_901, effort=True, seed=0):
+    rng = np.random.default_rng(seed)
+    m = JointState()
+    m.header.stamp.sec, m.header.stamp.nanosec = sec, nsec
+    m.header.frame_id = frame
+    m.name = list(names)
+    m.position = rng.normal(size=len(names)).tolist()
+    m.velocity = rng.normal(size=len(names)).tolist()
+    m.effort = rng.normal(size=len(names)).tolist() if effort else []
+    return m
+
+
+# name and frame lengths that move the float arrays across every 8-byte alignment
+@pytest.mark.parametrize("names, frame", [
+    (["a"], ""), (["ab", "c"], "b"), (["shoulder", "elbow", "w"], "base_link"),
+    ([f"joint_{i}" for i in range(7)], "xyz"), (["x" * 13, "y" * 6, "z"], "fr"),
+])
+@pytest.mark.parametrize("effort", [True, False])
+def test_joint_state_decoder_equals_rclpy(names, frame, effort):
+    dec = JointStateDecoder(list(reversed(names)))  # another order than the message's
+    for seed in range(3):  # first call parses, the next ones take the cached fast path
+        m = _joint_state(names, frame, sec=10 + seed, effort=effort, seed=seed)
+        assert dec.decode(serialize_message(m))
+        assert dec.stamp_ns == (10 + seed) * 1_000_000_000 + 345_678_901
+        assert (dec.sec, dec.nanosec) == (10 + seed, 345_678_901)
+        np.testing.assert_array_equal(dec.q, list(reversed(m.position)))
+        np.testing.assert_array_equal(dec.v, list(reversed(m.velocity)))
+    assert dec.names == names
+
+
+def test_joint_state_decoder_follows_a_change_and_refuses_bad_bytes():
+    dec = JointStateDecoder(["b", "a"])
+    assert dec.decode(serialize_message(_joint_state(["a", "b"])))
+    m = _joint_state(["b", "a", "c"], frame="other", seed=5)  # new names and frame: re-parse
+    assert dec.decode(serialize_message(m))
+    np.testing.assert_array_equal(dec.q, m.position[:2])
+    q_before = dec.q.copy()
+    raw = serialize_message(m)
+    for bad in (raw[:-9], b"\x00\x00" + raw[2:], raw[:10],
+                serialize_message(_joint_state(["a"])),  # joint b missing
+                serialize_message(JointState(name=["a", "b"], position=[1.0, 2.0],
+                                             velocity=[1.0]))):  # lengths differ
+        assert not dec.decode(bad)
+        np.testing.assert_array_equal(dec.q, q_before)  # nothing changed
+
+
+@pytest.mark.parametrize("labels", [[], ["joint"], ["a", "bcdef"]])
+@pytest.mark.parametrize("n", [1, 6, 7])
+def test_float64_array_decoder_equals_rclpy(labels, n):
+    dec = Float64ArrayDecoder(n)
+    rng = np.random.default_rng(n)
+    for offset in (0, 123_456, 2**32 - 1):
+        m = Float64MultiArray()
+        m.layout.dim = [MultiArrayDimension(label=lab, size=n, stride=n) for lab in labels]
+        m.layout.data_offset = offset
+        m.data = rng.normal(size=n).tolist()
+        assert dec.decode(serialize_message(m))
+        assert dec.data_offset == offset
+        np.testing.assert_array_equal(dec.data, m.data)
+    wrong = Float64MultiArray(data=[1.0] * (n + 1))
+    assert not dec.decode(serialize_message(wrong))
+    assert not dec.decode(serialize_message(m)[:-8])
