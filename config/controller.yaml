@@ -16,3 +16,5 @@ controller:
     command_topic: /effort_controller/commands
     policy_topic: /aac/policy
     diagnostics_rate: 1.0
+    realtime_priority: 0      # SCHED_FIFO 1-99 for all threads (as ros2_control thread_priority); 0 = normal
+    # cpu_affinity: [1]       # pin all threads to these CPUs (as ros2_control cpu_affinity); default none

@@ -14,3 +14,4 @@ recorder:
     poll_period: 0.5          # s, steady clock: graph poll for new topics
     diagnostics_period: 1.0   # s, steady clock: counts on /diagnostics (0 = off)
     diagnostics_topic: /diagnostics
+    realtime_priority: 0      # SCHED_FIFO 1-99 (e.g. below a FIFO control loop); 0 = normal

@@ -3,7 +3,11 @@
 Phases (progress on stderr, JSON on stdout and in ``--json FILE``):
 
 1. **lockstep** — sim_arm (lockstep, 7-DOF arm) + controller + recorder (+ planner for phase 2),
-   all on sim time. ``lockstep_steps_per_s`` = sim steps per wall-clock second, from the
+   all on sim time; with ``--realtime-priority`` > 0 run twice: normal scheduling first
+   (``lockstep_baseline_normal_scheduling``, and phase 2 in that stack), then sim_arm and
+   controller at that SCHED_FIFO priority pinned to one CPU each and the recorder 10 below
+   (the top-level ``lockstep_*`` keys; ``lockstep_scheduling`` says what was applied).
+   ``lockstep_recorder_missing_states`` = ticks missing from the run's bag (``rosbags``). ``lockstep_steps_per_s`` = sim steps per wall-clock second, from the
    ``ticks`` counter the sim reports on ``/diagnostics`` (difference of two reports
    ``--lockstep-seconds`` apart; ``lockstep_realtime_factor`` = sim s per wall s).
 2. **planner** — ``--goals`` valid goals, one at a time, into the running lockstep stack;
@@ -781,6 +785,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         probe.close()
     rc = [p.proc.returncode for p in procs]
     result["lockstep_exit_codes"] = dict(zip([p.label for p in procs], rc))
+    result["lockstep_recorder_missing_states"] = _bag_missing_ticks(log_dir / "bag_lockstep")
+
+    # ---- phase 1b: lockstep again, tuned (SCHED_FIFO, pinned) ------------------------------
+    if args.realtime_priority > 0:
+        base = {k: result[k] for k in ("lockstep_steps_per_s", "lockstep_realtime_factor",
+                                       "lockstep_recorder_missing_states")}
+        base["scheduling"] = "normal"
+        result["lockstep_baseline_normal_scheduling"] = base
+        tuned = _lockstep_tuned_phase(args, log_dir, env, pin)
+        result.update(tuned)
 
     # ---- phase 3: real time --------------------------------------------------------------
     if args.realtime_seconds > 0:
@@ -918,3 +932,70 @@ def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
              f"{out['realtime_tick_rate_hz']:.0f} ticks/s, latency median "
              f"{out['realtime_latency_median_s'] * 1e3:.3f} ms")
     return out
+
+
+def _bag_missing_ticks(bag: Path, dt_ns: int = 1_000_000) -> int | None:
+    """Ticks missing between the first and last ``/joint_states`` of a lockstep bag.
+
+    Read with ``rosbags`` (the independent reader); None if the bag cannot be read.
+    """
+    from rosbags.highlevel import AnyReader
+
+    ticks: set[int] = set()
+    try:
+        with AnyReader([bag]) as reader:
+            conns = [c for c in reader.connections if c.topic == "/joint_states"]
+            for conn, _t, raw in reader.messages(connections=conns):
+                m = reader.deserialize(raw, conn.msgtype)
+                ticks.add(round((m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)
+                                / dt_ns))
+    except Exception:  # noqa: BLE001 - a damaged bag is reported as None, not a crash
+        return None
+    return (max(ticks) - min(ticks) + 1 - len(ticks)) if ticks else None
+
+
+def _lockstep_tuned_phase(args: Any, log_dir: Path, env: Mapping[str, str],
+                          pin: tuple[int, int] | None) -> dict[str, Any]:
+    """The lockstep stack with sim_arm and controller at ``--realtime-priority`` (SCHED_FIFO),
+    pinned to one CPU each, and the recorder at that priority − 10 (so that it keeps up with
+    the faster loop); the planner at normal scheduling. Steps/s and what the recorder missed.
+    """
+    from aac_ros.bench.common import progress
+
+    prio = args.realtime_priority
+    rec_prio = max(1, prio - 10)
+    where = f", sim_arm on CPU {pin[0]}, controller on CPU {pin[1]}" if pin else ""
+    progress(f"bench loop: lockstep again with SCHED_FIFO {prio}{where}, recorder FIFO "
+             f"{rec_prio}")
+    bag = log_dir / "bag_lockstep_tuned"
+    probe = Probe("aac_bench_probe_tuned", joint_states=False, commands=False, policies=False)
+    procs: list[NodeProcess] = []
+    try:
+        procs.append(NodeProcess("recorder", {"use_sim_time": True, "bag_path": str(bag),
+                                              "realtime_priority": rec_prio},
+                                 log_dir=log_dir, env=env, label="recorder.lockstep_tuned"))
+        procs.append(NodeProcess("sim_arm", {"mode": "lockstep", "realtime_priority": prio,
+                                             **({"cpu_affinity": [pin[0]]} if pin else {})},
+                                 log_dir=log_dir, env=env, label="sim_arm.lockstep_tuned"))
+        procs.append(NodeProcess("controller", {"use_sim_time": True, "realtime_priority": prio,
+                                                **({"cpu_affinity": [pin[1]]} if pin else {})},
+                                 log_dir=log_dir, env=env, label="controller.lockstep_tuned"))
+        procs.append(NodeProcess("planner", {"use_sim_time": True}, log_dir=log_dir, env=env,
+                                 label="planner.lockstep_tuned"))
+        _measure_sim_rate(probe, 2.0, args.startup_timeout)  # warm-up
+        m = _measure_sim_rate(probe, args.lockstep_seconds, 30.0)
+        applied = _status_number(m["last"], "realtime_priority")
+    finally:
+        stop_all(reversed(procs))
+        probe.close()
+    missing = _bag_missing_ticks(bag)
+    progress(f"bench loop: lockstep (tuned) {m['steps_per_s']:.0f} steps/s, recorder missed "
+             f"{missing} states")
+    return {"lockstep_steps_per_s": m["steps_per_s"],
+            "lockstep_realtime_factor": m["realtime_factor"],
+            "lockstep_measured_wall_s": m["wall_s"],
+            "lockstep_recorder_missing_states": missing,
+            "lockstep_scheduling": {"sim_arm_and_controller_priority": int(applied or 0),
+                                    "recorder_priority": rec_prio,
+                                    "cpu_affinity": {"sim_arm": pin[0], "controller": pin[1]}
+                                    if pin else None}}

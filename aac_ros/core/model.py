@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from aac_ros.core.tick import clip_count, midstep_state
 from aac_ros.errors import UserError
 
 __all__ = ["ArmModel", "TorqueMap", "IKError", "REVOLUTE_JOINT_TYPES"]
@@ -432,15 +431,20 @@ class TorqueMap:
         self._vm = np.zeros(n)
         self.saturated_last: int = 0
         self.saturation_count: int = 0
+        # compiled kernels, imported here so that users of ArmModel alone (the simulator)
+        # do not load numba
+        from aac_ros.core.tick import clip_count, midstep_state
+
+        self._midstep_state, self._clip_count = midstep_state, clip_count
 
     def __call__(self, q, v, u) -> np.ndarray:
         """Saturated torque (N·m) at state ``(q, v)`` for the acceleration ``u`` (rad/s²)."""
         h = self.midstep_dt
         if h > 0.0:
-            midstep_state(h, q, v, u, self._qm, self._vm)  # q + h/2 v + h²/8 u, v + h/2 u
+            self._midstep_state(h, q, v, u, self._qm, self._vm)  # q + h/2 v + h²/8 u, v + h/2 u
             q, v = self._qm, self._vm
         raw = pin.rnea(self._model, self._data, q, v, u)
-        k = clip_count(raw, self._lo, self._hi, self._tau)
+        k = self._clip_count(raw, self._lo, self._hi, self._tau)
         self.saturated_last = k
         self.saturation_count += k
         return self._tau

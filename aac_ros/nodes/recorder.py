@@ -48,7 +48,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 from aac_ros.bag import schema
 from aac_ros.bag.writer import BagWriter
 from aac_ros.errors import UserError
-from aac_ros.nodes.common import run_node
+from aac_ros.nodes.common import declare_realtime_priority, run_node
 from aac_ros.paths import config_path
 
 NODE_NAME = "recorder"
@@ -140,6 +140,8 @@ class Recorder(Node):
         super().__init__(NODE_NAME, **kwargs)
         p = declare_parameters(self, PARAMETERS)
         self._validate(p)
+        # e.g. below a SCHED_FIFO control loop, so that the recorder still keeps up with it
+        self.realtime_priority = declare_realtime_priority(self)
         path = p["bag_path"] or datetime.datetime.now().strftime("aac_ros_%Y_%m_%d-%H_%M_%S")
         self.writer = BagWriter(Path(path), chunk_size=p["chunk_size"],
                                 compression=p["compression"], fsync=p["fsync"],
