@@ -130,6 +130,10 @@ class Stack:
             ["recorder"] if "recorder" in self.procs else [])
         stop_all(self.procs[n] for n in order)
         self.probe.close()
+        # "never a traceback": not at start, not while running, not while being stopped
+        broken = {p.label: p.stderr() for p in self.procs.values() if "Traceback" in p.stderr()}
+        assert not broken, "traceback in node log(s):\n" + "\n".join(
+            f"--- {label}:\n{text[-3000:]}" for label, text in broken.items())
 
     # -- waiting ---------------------------------------------------------------------------
     def wait_running(self, timeout: float = 60.0, states: int = 50) -> None:

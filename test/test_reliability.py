@@ -352,7 +352,10 @@ def _valid_target(m, frac: float = 0.3, sign: float = 1.0) -> np.ndarray:
 def goal_stack(tmp_path_factory):
     if missing_nodes:
         pytest.skip(f"nodes not written yet: {', '.join(missing_nodes)}")
+    # paced: the tests compare the probe's log of joint states with plans, so the probe (a
+    # Python subscriber in this process) must keep up with the loop
     stack = Stack(tmp_path_factory.mktemp("goal_stack"),
+                  params={"sim_arm": {"lockstep_max_rate": 1000.0}},
                   probe_kw={"plans": True, "commands": True})
     try:
         stack.wait_running()
@@ -464,7 +467,12 @@ def test_goal_while_running_preempts_from_current_state(goal_stack):
         log = list(probe.js_log)
         probe.js_log = None
     stamps = np.array([t for t, _ in log])
-    at_start = log[int(np.argmin(np.abs(stamps - pols[0].start_ns)))][1]
+    i_near = int(np.argmin(np.abs(stamps - pols[0].start_ns)))
+    # the probe must have seen the state at B's start (it keeps up: the stack is paced)
+    assert abs(stamps[i_near] - pols[0].start_ns) <= 1_000_000, \
+        f"the probe has no joint state within 1 ms of B's start ({stamps[i_near]} vs " \
+        f"{pols[0].start_ns} ns)"
+    at_start = log[i_near][1]
     assert np.abs(first - at_start).max() < 0.03  # starts from the current state ...
     assert np.abs(first - q_start).max() > 0.05   # ... not where A started
     # ... and B wins: the arm ends at B's target, not A's

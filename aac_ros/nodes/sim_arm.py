@@ -376,7 +376,12 @@ class _FixedRateLoop(threading.Thread):
                 time.sleep(wait * 1e-9)
             if self._stop_event.is_set() or not self._context.ok():
                 break
-            self._tick()
+            try:
+                self._tick()
+            except Exception:  # noqa: BLE001
+                if self._context.ok():
+                    raise
+                break  # SIGINT/SIGTERM shut the context down during this tick's publish
             deadline += period
             late = time.monotonic_ns() - deadline
             if late > period:  # more than a whole period behind: skip, do not burst
