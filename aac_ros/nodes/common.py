@@ -353,7 +353,8 @@ class LatestMessage:
     Parameters
     ----------
     node
-        The owning node (its context and name; the helper node is ``<name>_latest``).
+        The owning node (its context and name; the helper node is
+        ``<name>_latest_<topic>``, e.g. ``planner_latest_joint_states``).
     msg_type, topic
         As for ``create_subscription``.
     qos
@@ -361,9 +362,11 @@ class LatestMessage:
     """
 
     def __init__(self, node: Node, msg_type: Any, topic: str, qos: QoSProfile) -> None:
+        # one helper node per reader, named after the topic (node names must be unique)
+        suffix = "".join(c if c.isalnum() else "_" for c in topic.strip("/"))
         self._node = rclpy.create_node(
-            f"{node.get_name()}_latest", namespace=node.get_namespace(), context=node.context,
-            start_parameter_services=False, enable_rosout=False)
+            f"{node.get_name()}_latest_{suffix}", namespace=node.get_namespace(),
+            context=node.context, start_parameter_services=False, enable_rosout=False)
         profile = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                              reliability=qos.reliability, durability=qos.durability)
         self._sub = self._node.create_subscription(msg_type, topic, _never_called, profile)
@@ -416,11 +419,6 @@ class OnDemandSimTime:
         self._reader = LatestMessage(node, ClockMsg, "/clock", QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=1,
             reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE))
-
-    @property
-    def active(self) -> bool:
-        """Whether ``/clock`` is read on demand (``use_sim_time`` was true)."""
-        return self._reader is not None
 
     def update(self) -> None:
         """Set the node's ROS clock to the newest ``/clock`` received (if any)."""
