@@ -110,14 +110,31 @@ def test_sweep_equals_stacked_least_squares_qp(seed, discount, extras):
         assert sol.value(x0) == pytest.approx(J, rel=1e-8)
 
 
-def test_fast_coupled_kernel_equals_dense_reference():
+# n = 4 takes the kernel's fused small-n pass, n = 13 (>= _FUSED_MAX_JOINTS) the row passes,
+# dgemm into P's upper blocks and the streamed gains
+@pytest.mark.parametrize("n", [4, R._FUSED_MAX_JOINTS + 1])
+def test_fast_coupled_kernel_equals_dense_reference(n):
     rng = np.random.default_rng(42)
-    pr = random_problem(rng, n=4, T=60, dt=0.01, discount=0.7, noise=True)
+    pr = random_problem(rng, n=n, T=60, dt=0.01, discount=0.7, noise=True)
     a, b = R.solve_dense(pr), R.solve(pr)
     np.testing.assert_allclose(b.w2, a.w2, rtol=1e-9, atol=1e-9 * np.abs(a.w2).max())
     np.testing.assert_allclose(b.w1, a.w1, rtol=1e-9, atol=1e-9 * np.abs(a.w1).max())
+    np.testing.assert_allclose(b.s, a.s, rtol=1e-9, atol=1e-9 * np.abs(a.s).max())
     np.testing.assert_allclose(b.P, a.P, rtol=1e-9, atol=1e-9 * np.abs(a.P).max())
     np.testing.assert_allclose(b.const, a.const, rtol=1e-9)
+    assert np.array_equal(b.P, b.P.transpose(0, 2, 1))          # mirrored: exactly symmetric
+    # the lazily filled P re-runs the same arithmetic: its P_0 is the first run's, bit for bit
+    assert np.array_equal(b.P[0], b._P0)
+
+
+@pytest.mark.parametrize("n", [3, R._FUSED_MAX_JOINTS + 2])
+def test_fast_coupled_kernel_equals_stacked_qp(n):
+    rng = np.random.default_rng(n)
+    pr = random_problem(rng, n=n, T=15, discount=0.4)
+    x0 = rng.standard_normal(3 * n)
+    U_qp = stacked_qp(pr, x0)
+    U, _ = rollout_controls(R.solve(pr), pr, x0)
+    assert np.abs(U - U_qp).max() / np.abs(U_qp).max() <= 1e-8
 
 
 def test_zoh_is_the_matrix_exponential():

@@ -61,6 +61,8 @@ import scipy.linalg
 try:  # numba is a hard dependency of the package, but keep the module importable without it
     import numba
 
+    from aac_ros.core._blas import call_dgemm, dgemm_address, store_fence, stream_f64
+
     _njit = numba.njit(cache=True, fastmath=False, nogil=True)
     # Re-association lets LLVM vectorise the reductions; NaN/inf semantics are kept (no
     # 'nnan'/'ninf') so the divergence checks stay meaningful. The sweep kernels divide only by
@@ -614,19 +616,23 @@ _FUSED_MAX_JOINTS = 12
 
 
 @_njit_kernel
-def _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, s, const, w1, w2, Quu_out, P0,
-                   store_P, write_gains, small):  # pragma: no cover - numba
+def _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, p_active, P, s, const, w1, w2, Quu_out,
+                   P0, store_P, write_gains, small, dgemm):  # pragma: no cover - numba
     """Coupled backward sweep exploiting A = A3 ⊗ I, B = B3 ⊗ I (n×n blocks of P).
 
     Per step, with P̃ = γ P_{k+1}:
 
-    * ``PA = P̃ A`` by rows (each row of P̃ is three n-blocks), ``Qux = (B'P̃) A``,
+    * ``Qux = (B'P̃) A`` by rows (each row of P̃ is three n-blocks),
       ``Quu = h q + (B'P̃) B``;
     * ``Quu = L L'`` (Cholesky; a non-positive pivot means Quu is not positive definite),
-      ``Quu⁻¹ = L⁻ᵀ L⁻¹``, ``−K = −Quu⁻¹ Qux`` (written to ``w2``), ``−Qux'K``;
-    * ``P_k = h p + A'(PA) − Qux'K`` on the upper triangle, mirrored (exactly symmetric); a
-      step whose p has a zero diagonal has p = 0 (p is PSD) and does not read p;
+      ``Quu⁻¹ = L⁻ᵀ L⁻¹``, ``−K = −Quu⁻¹ Qux`` (written to ``w2``);
+    * ``P_k = h p + A'P̃A − Qux'K`` on the upper triangle, mirrored (exactly symmetric): the
+      ``−Qux'K`` term is added by BLAS ``dgemm`` (address ``dgemm``, beta = 1) straight into P's
+      upper blocks; a step with ``p_active[t]`` false has p = 0 and does not read p;
       ``s_k = h p y + A'(s̃ − P̃d) − Qux' kff``, ``c_k = … − qu' kff``.
+
+    For large n (not ``small``) −K is computed in a scratch block and streamed into ``w2`` with
+    non-temporal stores: the gains are written once and not read again here.
 
     ``P`` (T+1, N, N) is written only when ``store_P`` (otherwise two N×N buffers alternate);
     ``P0`` always receives P_0; ``Quu_out`` is written with ``P``. ``w2`` receives −K only when
@@ -641,17 +647,11 @@ def _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, s, const, w1, w2, Q
     nn = np.uint64(n)
     n2 = np.uint64(2 * n)
     NN = np.uint64(N)
-    bufA = np.empty((N, N))
-    bufB = np.empty((N, N))
-    PA = np.empty((N, N))
+    bufA = np.zeros((N, N))   # dgemm adds into whole blocks, lower entries included (mirrored
+    bufB = np.zeros((N, N))   # over afterwards): keep them finite
+    vrow = np.empty(N)
     Qux = np.empty((n, N))
     brow = np.empty(N)
-    WtW = np.empty((N, N) if small else (0, 0))
-    W0 = np.empty((n, N))
-    W12 = np.empty((2 * n, 2 * n))
-    Qx0 = np.empty((n, n))
-    Qx12 = np.empty((n, 2 * n))
-    G12 = np.empty((n, 2 * n))
     Kscratch = np.empty((n, N))
     Quu = np.empty((n, n))
     L = np.empty((n, n))
@@ -666,6 +666,15 @@ def _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, s, const, w1, w2, Q
     qu = np.empty(n)
     ff = np.empty(n)
     has_c = CC.shape[0] == N
+    stream_gains = write_gains and not small
+    # dgemm's by-address scalars: dims N, n, 2n; alpha/beta 1, −1, 0; 'N', 'T'
+    dims = np.array([N, n, 2 * n], dtype=np.int32)
+    scal = np.array([1.0, -1.0, 0.0])
+    trans = np.array([ord("N"), ord("T")], dtype=np.uint8)
+    pN, pn, pn2 = dims.ctypes.data, dims.ctypes.data + 4, dims.ctypes.data + 8
+    pone, pmone, pzero = scal.ctypes.data, scal.ctypes.data + 8, scal.ctypes.data + 16
+    cN, cT = trans.ctypes.data, trans.ctypes.data + 1
+    f64 = np.uint64(8)
     # terminal: P_T = h p_T, s_T = h p_T y_T, c_T = y_T' s_T
     tT = np.uint64(T)
     Pcur = P[tT] if store_P else bufA
@@ -689,7 +698,7 @@ def _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, s, const, w1, w2, Q
             Pd = bufB
         else:
             Pd = bufA
-        G = w2[t] if write_gains else Kscratch
+        G = w2[t] if write_gains and not stream_gains else Kscratch
         sg = gate[t]
         a02, a10, a12 = h, sg * h, sg * h * h / 2   # A3 = [[1,0,h],[σh,1,σh²/2],[0,0,1]]
         b0, b1, b2 = h * h / 2, sg * h ** 3 / 6, h  # B3
@@ -757,17 +766,6 @@ def _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, s, const, w1, w2, Q
                                                   + b1 * (b0 * p10 + b1 * p11 + b2 * p12)
                                                   + b2 * (b0 * p20 + b1 * p21 + b2 * p22))
         else:
-            # PA = P̃ A by rows: column blocks [P̃_0 + σh P̃_1, P̃_1, h P̃_0 + σh²/2 P̃_1 + P̃_2].
-            # (Every inner loop stores to one array only, so that LLVM vectorises it.)
-            # (rows of block 2 enter the upper triangle of A'(PA) through column block 2 only)
-            for a in range(NN):
-                if a < n2:
-                    for c in range(nn):
-                        PA[a, c] = gamma * (Ps[a, c] + a10 * Ps[a, nn + c])
-                    for c in range(nn):
-                        PA[a, nn + c] = gamma * Ps[a, nn + c]
-                for c in range(nn):
-                    PA[a, n2 + c] = gamma * (a02 * Ps[a, c] + a12 * Ps[a, nn + c] + Ps[a, n2 + c])
             # row r of B'P̃ → Qux[r] = (B'P̃)[r] A, Quu[r] = h q[r] + (B'P̃)[r] B
             for r in range(nn):
                 for b in range(NN):
@@ -824,11 +822,10 @@ def _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, s, const, w1, w2, Q
             for j in range(i):
                 Li[i, j] = -tmp[j] / lii
             Li[i, i] = 1.0 / lii
-        np.dot(Li.T, Li, Qi)
-        for i in range(nn):
-            for j in range(nn):
-                Qi[i, j] = -Qi[i, j]
-        # kff = Quu⁻¹ qu ; −K = Qi Qux (into w2) ; WtW = −Qux' K (upper triangle used)
+        # Fortran views: F(Qi) = Qi (symmetric) = −F(Li) F(Li)ᵀ
+        call_dgemm(dgemm, cN, cT, pn, pn, pn, pmone, Li.ctypes.data, pn, Li.ctypes.data, pn, pzero,
+                   Qi.ctypes.data, pn)
+        # kff = Quu⁻¹ qu ; −K = Qi Qux (into w2)
         qk = 0.0
         for i in range(nn):
             acc = 0.0
@@ -838,59 +835,62 @@ def _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, s, const, w1, w2, Q
             w1[t, i] = acc
             qk += qu[i] * acc
         np.dot(Qi, Qux, G)
-        if small:
-            np.dot(Qux.T, G, WtW)
-        else:
-            # only the upper blocks of −Qux'K: block row 0 (n × N) and blocks 11, 12, 22 (2n × 2n)
-            for i in range(nn):
-                for c in range(nn):
-                    Qx0[i, c] = Qux[i, c]
-                for c in range(n2):
-                    Qx12[i, c] = Qux[i, nn + c]
-                for c in range(n2):
-                    G12[i, c] = G[i, nn + c]
-            np.dot(Qx0.T, G, W0)
-            np.dot(Qx12.T, G12, W12)
-        # P_k = h p + A'(PA) − Qux'K on the upper triangle, then mirrored. p is symmetric PSD, so
+        # P_k = h p + A'P̃A − Qux'K on the upper triangle, then mirrored. p is symmetric PSD, so
         # a zero diagonal means p_k = 0 (|p_ab|² ≤ p_aa p_bb): such steps (flight) never read p.
-        pnz = False
-        for a in range(NN):
-            if p[t, a, a] != 0.0:
-                pnz = True
+        pnz = p_active[t]
         if small:                 # M is in Pd already
-            for a in range(NN):
-                if pnz:
+            if pnz:
+                for a in range(NN):
                     for b in range(a, NN):
-                        Pd[a, b] += h * p[t, a, b] + WtW[a, b]
-                else:
-                    for b in range(a, NN):
-                        Pd[a, b] += WtW[a, b]
+                        Pd[a, b] += h * p[t, a, b]
+            # Pd += Qux'G (Fortran views: F(Pd) += F(G) F(Qux)ᵀ)
+            call_dgemm(dgemm, cN, cT, pN, pN, pn, pone, G.ctypes.data, pN, Qux.ctypes.data, pN, pone,
+                       Pd.ctypes.data, pN)
         else:
-            for r in range(nn):
+            # A'P̃A on the upper triangle, row by row: row a of A'P̃ (a combination of P̃'s rows,
+            # A' = A3' ⊗ I) times A, whose column blocks are [v0 + σh v1, v1, h v0 + σh²/2 v1 + v2].
+            # (Every inner loop stores to one array only, so that LLVM vectorises it.)
+            for r in range(nn):           # block row 0: v = P̃_0r + σh P̃_1r
                 a = r
-                if pnz:
-                    for b in range(a, NN):
-                        Pd[a, b] = PA[r, b] + a10 * PA[nn + r, b] + h * p[t, a, b] + W0[r, b]
-                else:
-                    for b in range(a, NN):
-                        Pd[a, b] = PA[r, b] + a10 * PA[nn + r, b] + W0[r, b]
-            for r in range(nn):
+                for b in range(NN):
+                    vrow[b] = gamma * (Ps[r, b] + a10 * Ps[nn + r, b])
+                for c in range(r, nn):
+                    Pd[a, c] = vrow[c] + a10 * vrow[nn + c]
+                for c in range(nn):
+                    Pd[a, nn + c] = vrow[nn + c]
+                for c in range(nn):
+                    Pd[a, n2 + c] = a02 * vrow[c] + a12 * vrow[nn + c] + vrow[n2 + c]
+            for r in range(nn):           # block row 1: v = P̃_1r
                 a = nn + r
-                if pnz:
-                    for b in range(a, NN):
-                        Pd[a, b] = PA[nn + r, b] + h * p[t, a, b] + W12[r, b - nn]
-                else:
-                    for b in range(a, NN):
-                        Pd[a, b] = PA[nn + r, b] + W12[r, b - nn]
-            for r in range(nn):
+                for c in range(r, nn):
+                    Pd[a, nn + c] = gamma * Ps[a, nn + c]
+                for c in range(nn):
+                    Pd[a, n2 + c] = gamma * (a02 * Ps[a, c] + a12 * Ps[a, nn + c] + Ps[a, n2 + c])
+            for r in range(nn):           # block row 2: v = h P̃_0r + σh²/2 P̃_1r + P̃_2r
                 a = n2 + r
-                if pnz:
+                for c in range(r, nn):
+                    vrow[c] = gamma * (a02 * Ps[r, c] + a12 * Ps[nn + r, c] + Ps[a, c])
+                for c in range(r, nn):
+                    vrow[nn + c] = gamma * (a02 * Ps[r, nn + c] + a12 * Ps[nn + r, nn + c] + Ps[a, nn + c])
+                for c in range(r, nn):
+                    vrow[n2 + c] = gamma * (a02 * Ps[r, n2 + c] + a12 * Ps[nn + r, n2 + c] + Ps[a, n2 + c])
+                for c in range(r, nn):
+                    Pd[a, n2 + c] = a02 * vrow[c] + a12 * vrow[nn + c] + vrow[n2 + c]
+            if pnz:
+                for a in range(NN):
                     for b in range(a, NN):
-                        Pd[a, b] = (a02 * PA[r, b] + a12 * PA[nn + r, b] + PA[n2 + r, b] + h * p[t, a, b]
-                                    + W12[nn + r, b - nn])
-                else:
-                    for b in range(a, NN):
-                        Pd[a, b] = a02 * PA[r, b] + a12 * PA[nn + r, b] + PA[n2 + r, b] + W12[nn + r, b - nn]
+                        Pd[a, b] += h * p[t, a, b]
+            # only P's upper blocks need Qux'G: block row 0 (n × N) and blocks 11, 12, 22
+            # (2n × 2n). Fortran views: F(Pd_IJ) += F(G_J) F(Qux_I)ᵀ, leading dimension N.
+            call_dgemm(dgemm, cN, cT, pN, pn, pn, pone, G.ctypes.data, pN, Qux.ctypes.data, pN, pone,
+                       Pd.ctypes.data, pN)
+            call_dgemm(dgemm, cN, cT, pn2, pn2, pn, pone, G.ctypes.data + nn * f64, pN,
+                       Qux.ctypes.data + nn * f64, pN, pone, Pd.ctypes.data + (nn * NN + nn) * f64, pN)
+            if stream_gains:
+                gt = w2[t].ctypes.data
+                for i in range(nn):
+                    for c in range(NN):
+                        stream_f64(gt + (i * NN + c) * f64, G[i, c])
         for a in range(NN):
             for b in range(a + u1, NN):
                 Pd[b, a] = Pd[a, b]
@@ -926,6 +926,8 @@ def _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, s, const, w1, w2, Q
         if not np.isfinite(const[t]):
             return ti
         Pcur = Pd
+    if stream_gains:
+        store_fence()
     for a in range(NN):
         for b in range(NN):
             P0[a, b] = Pcur[a, b]
@@ -1178,23 +1180,39 @@ def _feedforward_separable(pr: SeparableAACProblem, sol: AACSolution) -> AACSolu
                        _Quu=sol._Quu, _k_joint=pr.k)
 
 
+@_njit
+def _task_steps(p, out):  # pragma: no cover - numba
+    """``out[t]`` = whether ``p[t]`` ≠ 0. p is PSD, so p_t = 0 exactly when its diagonal is 0
+    (|p_ab|² ≤ p_aa p_bb). One pass before the sweep: the kernel's per-step strided check cost
+    ~4 % of the 30-DOF sweep, numpy's ``diagonal().any()`` 4× this loop."""
+    for t in range(p.shape[0]):
+        nz = False
+        for a in range(p.shape[1]):
+            if p[t, a, a] != 0.0:
+                nz = True
+                break
+        out[t] = nz
+    return out
+
+
 def _coupled_source(pr: AACProblem) -> tuple:
     """The arguments of :func:`_sweep_coupled` that define the solution (kept for the lazy P)."""
     CC = pr.c @ pr.c.T if pr.c is not None else np.zeros((0, 0))
+    p_active = _task_steps(pr.p, np.empty(pr.p.shape[0], dtype=np.bool_))
     return (pr.dt, discount_factor(pr.dt, pr.discount), pr.p, pr.q, pr.y, pr.omega, pr.k, pr.gate,
-            CC, pr.n < _FUSED_MAX_JOINTS)
+            CC, p_active, pr.n < _FUSED_MAX_JOINTS)
 
 
 def _coupled_value_hessians(src: tuple) -> tuple[np.ndarray, np.ndarray]:
     """Re-run the coupled sweep storing every P_k and Quu_k (same arithmetic as the first run)."""
-    h, gamma, p, q, y, omega, k, gate, CC, small = src
+    h, gamma, p, q, y, omega, k, gate, CC, p_active, small = src
     T, n = q.shape[0], q.shape[1]
     N = 3 * n
-    P = np.empty((T + 1, N, N))
+    P = np.zeros((T + 1, N, N))   # the kernel's dgemm adds into lower entries too (then mirrored)
     Quu = np.empty((T, n, n))
-    bad = _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, P, np.empty((T + 1, N)),
+    bad = _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, p_active, P, np.empty((T + 1, N)),
                          np.empty(T + 1), np.empty((T, n)), np.empty((1, n, N)), Quu,
-                         np.empty((N, N)), True, False, small)
+                         np.empty((N, N)), True, False, small, dgemm_address())
     if bad >= 0:  # pragma: no cover - the first run succeeded on the same data
         raise FloatingPointError(f"the Riccati sweep failed at step {bad} while filling P")
     return P, Quu
@@ -1204,14 +1222,14 @@ def _solve_coupled(pr: AACProblem) -> AACSolution:
     T, n = pr.steps, pr.n
     N = 3 * n
     src = _coupled_source(pr)
-    h, gamma, p, q, y, omega, k, gate, CC, small = src
+    h, gamma, p, q, y, omega, k, gate, CC, p_active, small = src
     s = np.empty((T + 1, N))
     const = np.empty(T + 1)
     w1 = np.empty((T, n))
     w2 = np.empty((T, n, N))
     P0 = np.empty((N, N))
-    bad = _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, np.empty((0, N, N)), s, const, w1, w2,
-                         np.empty((0, n, n)), P0, False, True, small)
+    bad = _sweep_coupled(h, gamma, p, q, y, omega, k, gate, CC, p_active, np.empty((0, N, N)), s, const,
+                         w1, w2, np.empty((0, n, n)), P0, False, True, small, dgemm_address())
     if bad >= 0:
         raise FloatingPointError(f"the Riccati sweep failed at step {bad} (Quu not positive definite or NaN)")
     return AACSolution(h, n, w1, s, const, pr.gate, pr.k, _w2=w2, _P0=P0, _P_source=src)
