@@ -24,7 +24,6 @@ from collections.abc import Sequence
 import numpy as np
 
 _U32 = struct.Struct("<I")
-_STAMP = struct.Struct("<iI")
 _PAYLOAD = 4  # encapsulation header; CDR alignment is relative to the byte after it
 
 
@@ -67,33 +66,44 @@ class JointStateDecoder:
     """
 
     def __init__(self, joint_names: Sequence[str]) -> None:
+        from aac_ros.core.tick import NOT_DECODED, decode_joint_state  # numba: controller only
+
+        self._kernel, self._not_decoded = decode_joint_state, NOT_DECODED
         self.joint_names = list(joint_names)
         n = len(self.joint_names)
         self.q = np.zeros(n)
         self.v = np.zeros(n)
-        self.sec = self.nanosec = 0
         self.stamp_ns = -1
         self.names: list[str] = []
-        self._prefix: bytes | None = None  # frame id + names + position count, as bytes
-        self._size = 0
-        self._m = 0
-        self._pos = self._vel = self._vel_count = 0
+        # learnt from the first message (see _parse): frame id + names + position count as
+        # bytes, [size, m, position offset, velocity offset, velocity count offset]
+        self._prefix = np.zeros(0, np.uint8)
+        self._layout = np.full(5, -1, dtype=np.int64)
+        self._scratch = np.zeros(0)
+        self._scratch_u8 = self._scratch.view(np.uint8)
         self._index = np.zeros(n, dtype=np.intp)
+
+    @property
+    def sec(self) -> int:
+        """``header.stamp.sec`` of the last decoded message."""
+        return divmod(self.stamp_ns, 1_000_000_000)[0]
+
+    @property
+    def nanosec(self) -> int:
+        """``header.stamp.nanosec`` of the last decoded message."""
+        return divmod(self.stamp_ns, 1_000_000_000)[1]
 
     def decode(self, data: bytes) -> bool:
         """Read stamp, θ and θ̇ from ``data``; False if the bytes are not a usable JointState
-        (then nothing is changed)."""
-        prefix = self._prefix
-        if (prefix is None or len(data) != self._size or data[1] != 1 or data[0] != 0
-                or data[12:12 + len(prefix)] != prefix
-                or _U32.unpack_from(data, self._vel_count)[0] != self._m):
+        (then nothing is changed). One compiled call unless the layout changed."""
+        stamp = self._kernel(data, self._prefix, self._layout, self._index, self._scratch_u8,
+                             self.q, self.v) if self._layout[0] >= 0 else self._not_decoded
+        if stamp == self._not_decoded:
             if not self._parse(data):
                 return False
-        self.sec, self.nanosec = _STAMP.unpack_from(data, 4)
-        self.stamp_ns = self.sec * 1_000_000_000 + self.nanosec
-        m = self._m
-        np.take(np.frombuffer(data, np.float64, m, self._pos), self._index, out=self.q)
-        np.take(np.frombuffer(data, np.float64, m, self._vel), self._index, out=self.v)
+            stamp = self._kernel(data, self._prefix, self._layout, self._index, self._scratch_u8,
+                                 self.q, self.v)
+        self.stamp_ns = stamp
         return True
 
     def _parse(self, data: bytes) -> bool:
@@ -130,10 +140,10 @@ class JointStateDecoder:
             return False
         self.names = names
         self._index[:] = index
-        self._m = count
-        self._pos, self._vel, self._vel_count = pos, vel, vel_count
-        self._size = len(data)
-        self._prefix = bytes(data[12:prefix_end])
+        self._layout[:] = (len(data), count, pos, vel, vel_count)
+        self._prefix = np.frombuffer(data, np.uint8, prefix_end - 12, 12).copy()
+        self._scratch = np.zeros(2 * count)            # float64: 8-byte aligned
+        self._scratch_u8 = self._scratch.view(np.uint8)
         return True
 
 

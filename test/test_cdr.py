@@ -40,6 +40,13 @@ def test_joint_state_decoder_equals_rclpy(names, frame, effort):
     assert dec.names == names
 
 
+def test_joint_state_decoder_reads_a_negative_stamp():
+    dec = JointStateDecoder(["a"])
+    for sec in (5, -3):        # the second message takes the compiled path
+        assert dec.decode(serialize_message(_joint_state(["a"], sec=sec, nsec=7)))
+        assert dec.stamp_ns == sec * 1_000_000_000 + 7 and (dec.sec, dec.nanosec) == (sec, 7)
+
+
 def test_joint_state_decoder_follows_a_change_and_refuses_bad_bytes():
     dec = JointStateDecoder(["b", "a"])
     assert dec.decode(serialize_message(_joint_state(["a", "b"])))

@@ -21,11 +21,10 @@ Phases (progress on stderr, JSON on stdout and in ``--json FILE``):
    diagnostics; ``realtime_sim_latency_*`` = median/p99 of those latencies over the sim's last
    4096 answers). ``realtime_answered_before_next_tick_fraction`` = 1 − missing/ticks, the
    stricter count of the sim's loop (after a late tick the next one comes less than 1 ms
-   later). ``realtime_latency_*`` = wall time between a probe
-   subscriber receiving a state and receiving the command that answers it (matched by the
-   stamp key in ``layout.data_offset``): the controller's response time plus the difference
-   of two DDS deliveries to the probe, measured in a third process (so an upper-bound-ish
-   estimate on a loaded machine).
+   later). ``realtime_latency_*`` = the sim's state → command latencies (the same as
+   ``realtime_sim_latency_*``: what hardware would see). No third process subscribes to the
+   1 kHz topics in this phase: a probe doing so (2000 Python callbacks a second) took CPU
+   from the loop it measured on this 2-CPU machine; the probe reads ``/diagnostics`` only.
 
 ``machine_scheduling_stalls``: before the real-time runs, a 3 s busy loop counts the gaps
 > 1 ms in which this process did not run at all (other work, or the hypervisor taking the
@@ -261,14 +260,11 @@ class Probe:
     clock
         Subscribe to ``/clock`` (best effort, latest only) so :meth:`stamp_ns` follows sim time
         without the cost of deserialising every joint state.
-    latency
-        Match each command to the state it answers (``layout.data_offset`` = stamp key) and
-        record the wall time from the probe receiving the state to it receiving the command.
     """
 
     def __init__(self, name: str = "aac_probe", *, joint_states: bool = True,
                  commands: bool = True, policies: bool = True, plans: bool = False,
-                 keep_policy_data: bool = False, latency: bool = False,
+                 keep_policy_data: bool = False,
                  answer: bool = False, clock: bool = False,
                  state_topic: str = "/joint_states",
                  command_topic: str = "/effort_controller/commands") -> None:
@@ -309,9 +305,6 @@ class Probe:
         self.plans: list[tuple[float, str, list[str], np.ndarray, np.ndarray]] = []
         self.diag_count = 0
         self.keep_policy_data = keep_policy_data
-        self.latency = latency
-        self._state_wall: dict[int, float] = {}
-        self.latencies: list[float] = []
         self._key = None
         self.answer = answer
 
@@ -386,7 +379,6 @@ class Probe:
                 self.status_counts[st.name] += 1
 
     def _on_js(self, msg) -> None:
-        wall = time.perf_counter()
         stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
         pos = np.array(msg.position, dtype=float)
         if self.answer:
@@ -404,11 +396,6 @@ class Probe:
                 self.js_names = list(msg.name)
             if self.js_log is not None:
                 self.js_log.append((stamp, pos))
-            if self.latency:
-                self._state_wall[self._key(msg.header.stamp)] = wall
-                if len(self._state_wall) > 4096:
-                    for k in list(self._state_wall)[:2048]:
-                        del self._state_wall[k]
 
     def _on_clock(self, msg) -> None:
         t = int(msg.clock.sec) * 1_000_000_000 + int(msg.clock.nanosec)
@@ -428,10 +415,6 @@ class Probe:
                     self.cmd_abs_max = a
                 else:
                     np.maximum(self.cmd_abs_max, a, out=self.cmd_abs_max)
-            if self.latency:
-                t0 = self._state_wall.pop(int(msg.layout.data_offset), None)
-                if t0 is not None:
-                    self.latencies.append(wall - t0)
 
     def _on_policy(self, msg) -> None:
         wall = time.perf_counter()
@@ -720,7 +703,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     result["sources"] = {
         "lockstep_steps_per_s": "sim_arm /diagnostics 'ticks' over wall time",
         "realtime_on_time_fraction": "sim_arm /diagnostics: answered_within_dt / ticks",
-        "realtime_latency": "probe subscriber: state receipt -> matching command receipt",
+        "realtime_latency": "sim_arm /diagnostics: state publish -> matching command received",
         "plan_latency": "probe: goal publish -> /aac/policy receipt"}
 
     # ---- phase 1 + 2: lockstep -----------------------------------------------------------
@@ -877,8 +860,7 @@ def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
     ctrl_extra = {"cpu_affinity": [pin[1]]} if pin else {}
     progress(f"bench loop: real time 1 kHz for {args.realtime_seconds:g} s (sim_arm + "
              f"controller, {what})")
-    probe = Probe("aac_bench_probe_rt", joint_states=True, commands=True, policies=False,
-                  latency=True)
+    probe = Probe("aac_bench_probe_rt", joint_states=False, commands=False, policies=False)
     procs = []
     tag = f"realtime.prio{priority}"
     try:
@@ -894,12 +876,8 @@ def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
             raise RuntimeError("real-time sim_arm reports no ticks")
         # warm-up: skip the first second of commands
         first = _wait_diag(probe, "sim_arm", 10.0, since=first.wall + 1.0)
-        with probe.lock:
-            probe.latencies.clear()
         last = _wait_diag(probe, "sim_arm", args.realtime_seconds + 10.0,
                           since=first.wall + args.realtime_seconds)
-        with probe.lock:
-            lats = list(probe.latencies)
         ctrl = probe.latest_status("controller")
     finally:
         stop_all(reversed(procs))
@@ -922,10 +900,10 @@ def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
         "realtime_sim_latency_p99_s": sim_p99 * 1e-6 if sim_p99 is not None else None,
         "realtime_tick_rate_hz": d["ticks"] / wall,
         "realtime_counts": {**d, "wall_s": wall},
-        "realtime_latency_median_s": percentile(lats, 50),
-        "realtime_latency_p99_s": percentile(lats, 99),
-        "realtime_latency_samples": len(lats),
-        "realtime_latency_source": "probe subscriber (state receipt -> matching command receipt)",
+        "realtime_latency_median_s": sim_med * 1e-6 if sim_med is not None else None,
+        "realtime_latency_p99_s": sim_p99 * 1e-6 if sim_p99 is not None else None,
+        "realtime_latency_source": "sim_arm /diagnostics: state publish -> matching command "
+                                   "received (latency_median_us, latency_p99_us)",
         "controller_diagnostics_realtime": ctrl.values if ctrl else None,
     }
     progress(f"bench loop: real time ({what}) on-time {out['realtime_on_time_fraction']:.4f}, "

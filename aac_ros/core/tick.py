@@ -12,6 +12,8 @@ reference and against independent computations). Nothing here allocates.
   integral, clamped to ``±limit``.
 * :func:`midstep_state` — ``(θ + h/2 θ̇ + h²/8 u, θ̇ + h/2 u)``.
 * :func:`clip_count` — ``τ = clip(raw, lo, hi)`` and the number of clipped joints.
+* :func:`decode_joint_state` — stamp, θ, θ̇ from a ``JointState``'s CDR bytes (the layout
+  learnt by :class:`aac_ros.cdr.JointStateDecoder`).
 """
 from __future__ import annotations
 
@@ -89,9 +91,52 @@ def clip_count(raw: np.ndarray, lo: np.ndarray, hi: np.ndarray, out: np.ndarray)
     return k
 
 
+#: :func:`decode_joint_state`'s answer for bytes that do not match the learnt layout
+NOT_DECODED = np.iinfo(np.int64).min
+
+
+@_njit
+def _u32(data, o: int) -> int:
+    return (np.int64(data[o]) | (np.int64(data[o + 1]) << 8) | (np.int64(data[o + 2]) << 16)
+            | (np.int64(data[o + 3]) << 24))
+
+
+@_njit
+def decode_joint_state(data: bytes, prefix: np.ndarray, layout: np.ndarray, index: np.ndarray,
+                       scratch: np.ndarray, q: np.ndarray, v: np.ndarray) -> int:
+    """Stamp (ns) of a ``sensor_msgs/JointState`` CDR message, θ and θ̇ gathered into ``q``, ``v``.
+
+    ``layout`` = ``[size, m, position offset, velocity offset, velocity count offset]`` and
+    ``prefix`` (the bytes from offset 12: frame id, names, position count) were learnt from an
+    earlier message (:class:`aac_ros.cdr.JointStateDecoder`); ``q[j] = position[index[j]]``.
+    ``scratch`` (uint8, 16 m, 8-byte aligned) takes the two float64 arrays, which CDR places at
+    4 (mod 8) in the buffer. Returns :data:`NOT_DECODED` (nothing written) unless ``data`` is
+    little-endian CDR of exactly that layout.
+    """
+    size, m, pos, vel, vel_count = layout[0], layout[1], layout[2], layout[3], layout[4]
+    if len(data) != size or data[0] != 0 or data[1] != 1 or _u32(data, vel_count) != m:
+        return NOT_DECODED
+    for i in range(prefix.shape[0]):
+        if data[12 + i] != prefix[i]:
+            return NOT_DECODED
+    sec = _u32(data, 4)
+    if sec >= 2 ** 31:                    # int32
+        sec -= 2 ** 32
+    for i in range(8 * m):
+        scratch[i] = data[pos + i]
+        scratch[8 * m + i] = data[vel + i]
+    f = scratch.view(np.float64)
+    for j in range(index.shape[0]):
+        q[j] = f[index[j]]
+        v[j] = f[m + index[j]]
+    return sec * 1_000_000_000 + _u32(data, 8)
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel once, on tiny inputs."""
     z = np.zeros(1)
+    decode_joint_state(bytes(16), np.zeros(0, np.uint8), np.zeros(5, np.int64), np.zeros(1, np.intp),
+                       np.zeros(16, np.uint8), np.zeros(1), np.zeros(1))
     track_step(z, np.zeros((1, 3)), z, 1.0, 1e-3, z, z, np.zeros(3), np.zeros(1))
     hold_step(1.0, 1.0, 1.0, 1e-3, 1.0, z, z, z, np.zeros(1), np.zeros(1))
     midstep_state(1e-3, z, z, z, np.zeros(1), np.zeros(1))

@@ -481,13 +481,21 @@ def declare_cpu_affinity(node: Node) -> list[int]:
     if bad:
         raise UserError(f"{node.get_name()}: parameter 'cpu_affinity': CPUs {bad} are not "
                         f"available (this process may use {available})")
+    problem = set_process_affinity(cpus)
+    if problem:
+        node.get_logger().warning(f"cpu_affinity {cpus} not applied ({problem})")
+        return []
+    return list(cpus)
+
+
+def set_process_affinity(cpus) -> str | None:
+    """Pin every thread of this process to ``cpus`` (Linux); None on success, else why not."""
     try:
         for tid in (int(t) for t in os.listdir("/proc/self/task")):
             os.sched_setaffinity(tid, cpus)
-    except OSError as exc:
-        node.get_logger().warning(f"cpu_affinity {cpus} not applied ({exc.strerror})")
-        return []
-    return list(cpus)
+    except (OSError, AttributeError) as exc:
+        return getattr(exc, "strerror", None) or str(exc)
+    return None
 
 
 def set_process_realtime_priority(priority: int) -> str | None:
