@@ -1,4 +1,5 @@
-r"""Decoders of the two 1 kHz messages straight from their CDR bytes (no rclpy, no allocation).
+r"""Decoders of the two 1 kHz messages straight from their CDR bytes (no rclpy, no allocation),
+and an encoder for the command.
 
 The controller receives ``sensor_msgs/JointState`` and the simulator
 ``std_msgs/Float64MultiArray`` a thousand times a second. rclpy turns each into a Python
@@ -14,7 +15,8 @@ elements. The variable part before the float arrays (frame id, joint names; Mult
 dimensions) is parsed once and then only compared byte for byte; any change re-parses.
 Anything else (big-endian, truncated, other lengths) is refused (``decode`` returns False)
 and the caller falls back to the regular deserialiser. ``test/test_cdr.py`` checks the decoders
-against ``rclpy.serialization.serialize_message`` output.
+against ``rclpy.serialization.serialize_message`` output. :class:`Float64ArrayEncoder` writes
+the controller's command into a buffer laid out once by rclpy and publishes the bytes.
 """
 from __future__ import annotations
 
@@ -199,3 +201,37 @@ class Float64ArrayDecoder:
         self._size = len(data)
         self._prefix = bytes(data[4:offset_at])
         return True
+
+
+class Float64ArrayEncoder:
+    """``std_msgs/Float64MultiArray`` with fixed layout dimensions → its CDR bytes, in place.
+
+    The bytes of ``template`` (serialised once by rclpy) are kept; per message only
+    ``layout.data_offset`` and the values change, written straight into that buffer, and
+    :meth:`payload` hands the bytes to ``Publisher.publish`` (rclpy's ``publish_raw``: no
+    message conversion).
+
+    Attributes
+    ----------
+    values : ndarray, shape (n,)
+        Writable float64 view of the ``data`` field in the buffer.
+    """
+
+    def __init__(self, template) -> None:
+        from rclpy.serialization import serialize_message
+
+        raw = serialize_message(template)
+        layout = Float64ArrayDecoder(len(template.data))
+        if not layout.decode(raw):  # pragma: no cover - rclpy's own bytes
+            raise ValueError("cannot lay out this Float64MultiArray")
+        self._buf = bytearray(raw)
+        self._offset_at = layout._offset_at
+        self.values = np.frombuffer(self._buf, np.float64, layout.n, layout._data_at)
+
+    def set_data_offset(self, value: int) -> None:
+        """Write ``layout.data_offset`` (uint32)."""
+        _U32.pack_into(self._buf, self._offset_at, value)
+
+    def payload(self) -> bytes:
+        """The message's CDR bytes as they are now (a copy)."""
+        return bytes(self._buf)

@@ -1,13 +1,14 @@
-"""The raw CDR decoders (aac_ros/cdr.py) against rclpy's own serialisation of real messages."""
+"""The raw CDR decoders and the command encoder (aac_ros/cdr.py) against rclpy's own
+serialisation of real messages."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from aac_ros.cdr import Float64ArrayDecoder, JointStateDecoder
+from aac_ros.cdr import Float64ArrayDecoder, Float64ArrayEncoder, JointStateDecoder
 
 
 def _joint_state(names, frame="", sec=12, nsec=345_678_901, effort=True, seed=0):
@@ -79,3 +80,24 @@ def test_float64_array_decoder_equals_rclpy(labels, n):
     wrong = Float64MultiArray(data=[1.0] * (n + 1))
     assert not dec.decode(serialize_message(wrong))
     assert not dec.decode(serialize_message(m)[:-8])
+
+
+@pytest.mark.parametrize("labels", [[], ["joint"], ["a", "bcdef"]])
+@pytest.mark.parametrize("n", [1, 7])
+def test_float64_array_encoder_equals_rclpy(labels, n):
+    template = Float64MultiArray()
+    template.layout.dim = [MultiArrayDimension(label=lb, size=n, stride=n) for lb in labels]
+    template.data = [0.0] * n
+    enc = Float64ArrayEncoder(template)
+    rng = np.random.default_rng(n)
+    for key in (0, 123_456, 2 ** 32 - 1):
+        values = rng.normal(size=n)
+        enc.values[:] = values
+        enc.set_data_offset(key)
+        m = Float64MultiArray()
+        m.layout.dim = template.layout.dim
+        m.layout.data_offset = key
+        m.data = values.tolist()
+        assert enc.payload() == serialize_message(m)            # byte for byte
+        back = deserialize_message(enc.payload(), Float64MultiArray)
+        assert back.layout.data_offset == key and list(back.data) == values.tolist()

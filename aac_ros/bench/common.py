@@ -68,23 +68,32 @@ def write_json(result: dict, path: str | None) -> None:
     print(text)
 
 
-def scheduling_stalls(seconds: float = 2.0, threshold_s: float = 1e-3) -> dict[str, float]:
+def scheduling_stalls(seconds: float = 2.0, threshold_s: float = 1e-3,
+                      cpu: int | None = None) -> dict[str, float]:
     """How often this machine takes the CPU away from a running thread for > ``threshold_s``.
 
     A busy loop reads the monotonic clock back to back for ``seconds`` and records every gap
     longer than the threshold: time in which the thread did not run (preemption by other
     work, or the hypervisor descheduling the vCPU). No 1 kHz loop can be more punctual than
-    this, so the real-time figures are reported next to it.
+    this, so the real-time figures are reported next to it. ``cpu``: run the loop pinned to
+    that CPU (the calling thread only; its affinity is restored afterwards).
     """
+    before = os.sched_getaffinity(0) if cpu is not None else None
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})
     threshold_ns = int(threshold_s * 1e9)
     end = time.monotonic_ns() + int(seconds * 1e9)
     prev = time.monotonic_ns()
     gaps: list[int] = []
-    while prev < end:
-        now = time.monotonic_ns()
-        if now - prev > threshold_ns:
-            gaps.append(now - prev)
-        prev = now
+    try:
+        while prev < end:
+            now = time.monotonic_ns()
+            if now - prev > threshold_ns:
+                gaps.append(now - prev)
+            prev = now
+    finally:
+        if before is not None:
+            os.sched_setaffinity(0, before)
     return {"seconds": seconds, "threshold_s": threshold_s,
             "stalls_per_s": len(gaps) / seconds,
             "stalled_fraction": sum(gaps) * 1e-9 / seconds,

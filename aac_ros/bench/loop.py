@@ -28,7 +28,12 @@ Phases (progress on stderr, JSON on stdout and in ``--json FILE``):
 
 ``machine_scheduling_stalls``: before the real-time runs, a 3 s busy loop counts the gaps
 > 1 ms in which this process did not run at all (other work, or the hypervisor taking the
-vCPU away): a bound on how punctual any 1 kHz loop can be on this machine.
+vCPU away): a bound on how punctual any 1 kHz loop can be on this machine. With pinning,
+``machine_scheduling_stalls_per_cpu`` repeats it on each of the two CPUs, and
+``realtime_on_time_ceiling_estimate`` = 1 − the sum of their stalled fractions: a tick whose
+sim or controller CPU is taken away for > 1 ms cannot be answered within 1 ms, so the tuned
+run's ``realtime_on_time_fraction`` cannot be much above it (an estimate: the stalls vary
+between the 3 s samples and the run).
 
 Real time runs twice when ``--realtime-priority`` > 0: first with normal scheduling
 (``realtime_baseline_normal_scheduling``), then with sim_arm and controller at that SCHED_FIFO
@@ -787,6 +792,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         stalls = result["machine_scheduling_stalls"] = scheduling_stalls(3.0)
         progress(f"bench loop: {stalls['stalls_per_s']:.1f} stalls > 1 ms per second, longest "
                  f"{stalls['max_stall_s'] * 1e3:.1f} ms")
+        if pin and args.realtime_priority > 0:
+            # the two CPUs of the tuned run, each alone: a tick whose sim or controller CPU is
+            # away for > 1 ms cannot be answered on time
+            per_cpu = {str(c): scheduling_stalls(3.0, cpu=c) for c in pin}
+            away = sum(st["stalled_fraction"] for st in per_cpu.values())
+            result["machine_scheduling_stalls_per_cpu"] = per_cpu
+            result["realtime_on_time_ceiling_estimate"] = max(0.0, 1.0 - away)
+            progress("bench loop: per CPU " + ", ".join(
+                f"CPU {c}: {st['stalls_per_s']:.1f} stalls/s, {st['stalled_fraction'] * 100:.2f} % "
+                f"of the time away" for c, st in per_cpu.items())
+                + f"; on-time ceiling ~{result['realtime_on_time_ceiling_estimate']:.4f}")
         runs = [0] + ([args.realtime_priority] if args.realtime_priority > 0 else [])
         for prio in runs:
             rt = _realtime_phase(args, log_dir, env, prio, pin if prio else None)

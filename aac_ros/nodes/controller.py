@@ -12,7 +12,8 @@ Per joint state (``/joint_states``, stamped t):
    (with ``torque_at_midstep``, default on, evaluated at the mid-step state of the ZOH model
    ``(θ + h/2 θ̇ + h²/8 u, θ̇ + h/2 u)``), saturated at the URDF effort limits (:class:`aac_ros.core.model.TorqueMap`; saturated
    (tick, joint) pairs are counted and reported on ``/diagnostics``).
-3. Publish ``/effort_controller/commands`` (Float64MultiArray, joint order = ``joints``) with
+3. Publish ``/effort_controller/commands`` (Float64MultiArray, joint order = ``joints``; its
+   CDR bytes written in place and published raw, :class:`aac_ros.cdr.Float64ArrayEncoder`) with
    ``layout.data_offset`` = :func:`~aac_ros.nodes.common.stamp_key` of the state's stamp (the
    lockstep handshake of ``sim_arm``; ros2_control ignores it).
 
@@ -33,7 +34,7 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from aac_ros.cdr import JointStateDecoder
+from aac_ros.cdr import Float64ArrayEncoder, JointStateDecoder
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import (ERROR, LATCHED_QOS, OK, STATE_PUB_QOS, STATE_QOS, WARN,
                                   Diagnostics, JointStateView, OnDemandSimTime, declare,
@@ -122,10 +123,12 @@ class Controller(Node):
         self._decoder = JointStateDecoder(self.model.joint_names)
         self._state = JointStateView(self.model.joint_names)
         self._q, self._v = self._decoder.q, self._decoder.v
-        self._cmd = Float64MultiArray()
-        self._cmd.layout.dim = [MultiArrayDimension(label="joint", size=n, stride=n)]
-        self._cmd.data = [0.0] * n
-        self._cmd_view = np.frombuffer(self._cmd.data, dtype=np.float64)
+        # the command is written into its CDR bytes and published raw (aac_ros.cdr)
+        cmd = Float64MultiArray()
+        cmd.layout.dim = [MultiArrayDimension(label="joint", size=n, stride=n)]
+        cmd.data = [0.0] * n
+        self._cmd = Float64ArrayEncoder(cmd)
+        self._cmd_bytes = self._cmd.payload()
         self._last_stamp_ns = -1
         self._compute_ns = np.zeros(RING, dtype=np.int64)   # state in -> command ready
         self._callback_ns = np.zeros(RING, dtype=np.int64)  # ... -> published
@@ -180,14 +183,16 @@ class Controller(Node):
         t_ns = dec.stamp_ns
         if t_ns == self._last_stamp_ns:  # re-published state: same answer again
             self.republished_states += 1
-            self._cmd_pub.publish(self._cmd)
+            self._cmd_pub.publish(self._cmd_bytes)
             return
         u = self.tracker.acceleration(t_ns, self._q, self._v)
         tau = self.torque(self._q, self._v, u)
-        np.take(tau, self._cmd_order, out=self._cmd_view)
-        self._cmd.layout.data_offset = stamp_key_ns(t_ns)
+        cmd = self._cmd
+        np.take(tau, self._cmd_order, out=cmd.values)
+        cmd.set_data_offset(stamp_key_ns(t_ns))
+        self._cmd_bytes = cmd.payload()
         t1 = time.perf_counter_ns()
-        self._cmd_pub.publish(self._cmd)
+        self._cmd_pub.publish(self._cmd_bytes)
         self._last_stamp_ns = t_ns
         slot = self.ticks % RING
         self._compute_ns[slot] = t1 - t0
