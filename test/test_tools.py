@@ -78,3 +78,4 @@ def test_bench_plan_json_schema(tmp_path):
         assert {"name", "dof", "steps", "coupled", "median_s", "min_s", "runs", "baseline_median_s"} <= set(c)
         assert c["steps"] == 1300 and c["runs"] >= 5 and 0 < c["min_s"] <= c["median_s"]
         assert c["baseline_median_s"] > 0
+        assert c["baseline_max_rel_diff"] < 1e-8   # the fast solve and the baseline agree

@@ -1,4 +1,4 @@
-"""``aac-ros bench plan``: speed of the AAC sweep, with the dense numpy sweep as same-run baseline.
+"""``aac-ros bench plan``: speed of the AAC sweep, with a dense numpy sweep as same-run baseline.
 
 Cases (1 ms steps, 1.0 s flight + 0.3 s task window = 1300 steps):
 
@@ -9,6 +9,13 @@ Cases (1 ms steps, 1.0 s flight + 0.3 s task window = 1300 steps):
 
 BLAS is pinned to one thread (threadpoolctl): multithreaded BLAS makes these small problems
 slower. Numba compilation (or cache load) is timed separately as ``warmup_s``.
+
+Baseline (``baseline_median_s``): :func:`dense_sweep`, the plain way to write the sweep in
+numpy — full matrix products with the ZOH matrices, ``np.linalg.solve`` per step, no noise
+terms (the cases have none). It is leaner than ``riccati.solve_dense`` (the tests' reference,
+which carries every noise term and SciPy's checked Cholesky), so the speed-ups are not inflated
+by a slow reference. Each case also checks that the fast solve's gains equal the baseline's
+(``baseline_max_rel_diff``).
 """
 from __future__ import annotations
 
@@ -23,6 +30,39 @@ from aac_ros.bench.common import machine, progress, time_runs, versions, write_j
 from aac_ros.core import riccati as R
 
 TARGETS_S = {"7dof_separable": 0.2e-3, "7dof_coupled": 2e-3, "30dof_coupled": 40e-3, "retarget": 0.2e-3}
+
+
+def dense_sweep(pr: R.AACProblem) -> tuple[np.ndarray, np.ndarray]:
+    """The AAC sweep written plainly in numpy (no noise terms): ``(w1, w2)``.
+
+    Per step, with ``P̃ = γ P_{k+1}``, ``s̃ = γ s_{k+1}``, ``d = D k``: ``Quu = h q + B'P̃B``,
+    ``Qux = B'P̃A``, ``K = Quu⁻¹ Qux``, ``kff = Quu⁻¹ (B'(s̃ − P̃d) + h q ω)``,
+    ``P_k = h p + A'P̃A − Qux'K`` (symmetrised), ``s_k = h p y + A'(s̃ − P̃d) − Qux' kff``.
+    """
+    T, n, h = pr.steps, pr.n, pr.dt
+    gamma = R.discount_factor(h, pr.discount)
+    w1 = np.empty((T, n))
+    w2 = np.empty((T, n, 3 * n))
+    P = h * pr.p[T]
+    s = P @ pr.y[T]
+    zoh: dict[float, tuple] = {}
+    for t in range(T - 1, -1, -1):
+        sigma = float(pr.gate[t])
+        if sigma not in zoh:
+            zoh[sigma] = R.zoh(h, n, sigma)
+        A, B, D = zoh[sigma]
+        Pt, st = gamma * P, gamma * s
+        z = st - Pt @ (D @ pr.k[t])
+        BtP = B.T @ Pt
+        Quu = h * pr.q[t] + BtP @ B
+        Qux = BtP @ A
+        K = np.linalg.solve(Quu, Qux)
+        kff = np.linalg.solve(Quu, B.T @ z + h * pr.q[t] @ pr.omega[t])
+        P = h * pr.p[t] + A.T @ Pt @ A - Qux.T @ K
+        P = 0.5 * (P + P.T)
+        s = h * pr.p[t] @ pr.y[t] + A.T @ z - Qux.T @ kff
+        w1[t], w2[t] = kff, -K
+    return w1, w2
 
 
 def _coupled_case(n: int, rng: np.random.Generator, dt: float, flight: float, window: float) -> R.AACProblem:
@@ -66,12 +106,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             progress(f"bench plan: [{i}/{len(specs)}] {name}: {args.runs} solves")
             times = time_runs(func, args.runs)
             progress(f"bench plan: [{i}/{len(specs)}] {name}: {args.baseline_runs} dense baseline solves")
-            base = time_runs(lambda pr=dense_problem: R.solve_dense(pr), args.baseline_runs)
+            base = time_runs(lambda pr=dense_problem: dense_sweep(pr), args.baseline_runs)
+            fast, (bw1, bw2) = func(), dense_sweep(dense_problem)
+            diff = max(float(np.abs(fast.w2 - bw2).max() / np.abs(bw2).max()),
+                       float(np.abs(fast.w1 - bw1).max() / max(np.abs(bw1).max(), 1e-300)))
             med, bmed = float(np.median(times)), float(np.median(base))
             cases.append({
                 "name": name, "dof": dof, "steps": dense_problem.steps, "coupled": coupled,
                 "median_s": med, "min_s": float(times.min()), "runs": int(times.size),
                 "baseline_median_s": bmed, "baseline_runs": int(base.size),
+                "baseline_max_rel_diff": diff,
                 "speedup_vs_baseline": bmed / med, "target_s": TARGETS_S[name],
                 "meets_target": med <= TARGETS_S[name],
             })
