@@ -10,7 +10,9 @@ the posture inside the step), so the checks are:
 * whole trajectory: with the torque evaluated at the mid-step state (``TorqueMap(midstep_dt=h)``)
   the arm stays within 2e-5 rad of the plan's mean trajectory over the whole move, and it reaches
   the target to < 1 mrad; evaluated at the measured state it drifts ~1e-2 rad in flight (where
-  AAC's gains are low by design) — measured here, so the README's figures stay honest.
+  AAC's gains are low by design) — measured here, so the README's figures stay honest;
+* the identity itself: with the torque re-evaluated inside the step (continuous feedback
+  linearisation) the closed loop follows the expected trajectory within 1e-6 at every step.
 """
 from __future__ import annotations
 
@@ -96,3 +98,44 @@ def test_without_gravity_and_coriolis_compensation_the_plan_is_not_followed(arm)
         sim.step(arm.mass_matrix(sim.q) @ u)
         worst = max(worst, np.abs(sim.q - X[k + 1, :n]).max())
     assert worst > 1e-2
+
+
+def test_continuous_feedback_linearisation_follows_the_plan_exactly(arm):
+    """The identity behind the plan: with τ(t) = rnea(θ(t), θ̇(t), u_k) re-evaluated inside the
+    step (an inner torque loop much faster than 1 kHz), Pinocchio's forward dynamics give
+    θ̈ ≡ u_k, so the arm moves exactly as the planner's ZOH triple integrator predicts: the whole
+    closed-loop trajectory stays within 1e-6 (rad, rad/s) of the policy's expected trajectory at
+    every step. RK4 of that motion (quadratic in t within a step) is exact up to rounding."""
+    import pinocchio as pin
+
+    n = arm.n
+    pm = arm.model
+    pd = pm.createData()
+    q0 = np.clip(np.array([0.3, 0.4, 0.1, 0.9, 0.2, 0.1, 0.0]), arm.position_lower, arm.position_upper)
+    target = np.clip(q0 + np.array([0.4, 0.2, -0.2, 0.5, -0.3, 0.1, 0.1]),
+                     arm.position_lower, arm.position_upper)
+    problem = R.reach_problem(target[None], [0.6], dt=H, window=0.3)
+    solution = R.solve(problem)
+    X = solution.expected_trajectory(np.concatenate([q0, np.zeros(2 * n)]))
+    policy = Policy.from_solution(solution, problem.y[:, :, 0], target, 1, start_ns=0)
+    tracker = PolicyTracker(n, R.hold_gains(H))
+    tracker.set_policy(policy)
+
+    def accel(q, v, u):  # forward dynamics of the feedback-linearised torque
+        return pin.aba(pm, pd, q, v, pin.rnea(pm, pd, q, v, u).copy())
+
+    q, v = q0.copy(), np.zeros(n)
+    worst = 0.0
+    for k in range(policy.steps):
+        u = tracker.acceleration(k * 1_000_000, q, v).copy()
+        # RK4 on (q, v) with the torque re-evaluated at every stage
+        a1 = accel(q, v, u)
+        a2 = accel(q + H / 2 * v, v + H / 2 * a1, u)
+        a3 = accel(q + H / 2 * (v + H / 2 * a1), v + H / 2 * a2, u)
+        a4 = accel(q + H * (v + H / 2 * a2), v + H * a3, u)
+        q = q + H * v + H * H / 6 * (a1 + a2 + a3)
+        v = v + H / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
+        x = np.concatenate([q, tracker._integral, v])
+        worst = max(worst, np.abs(x - X[k + 1]).max())
+    assert worst <= 1e-6, worst
+    assert np.abs(q - target).max() < 1e-3
