@@ -14,6 +14,8 @@ planner:
     start_tolerance: 0.1      # s, accepted start in the past
     plan_decimation: 10       # /aac/plan: every 10th step (10 ms)
     goal_topic: /aac/goal
+    goal_point_topic: /aac/goal_point   # hand goals (geometry_msgs/PointStamped, root frame)
+    point_goal_duration: 1.0  # s from a hand goal's start to reaching the point
     joint_states_topic: /joint_states
     policy_topic: /aac/policy
     plan_topic: /aac/plan

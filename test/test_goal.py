@@ -172,3 +172,36 @@ def test_bad_yaml_is_one_line_naming_the_file(tmp_path, text, fragment):
 def test_missing_file(tmp_path):
     with pytest.raises(UserError, match="cannot read goal file"):
         parse_goal_file(tmp_path / "nope.yaml")
+
+
+# ---- hand goals ------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def arm():
+    from aac_ros.core.model import ArmModel
+
+    return ArmModel.default()
+
+
+def test_hand_goal_posture_reaches_the_point_near_the_current_posture(arm):
+    from aac_ros.core.goal import hand_goal_posture
+
+    q_now = np.array([0.3, 0.4, 0.0, 1.3, 0.0, 0.0, 0.0])
+    target = arm.hand_position(q_now) + np.array([0.05, -0.04, 0.06])
+    q = hand_goal_posture(arm, target, q_now)
+    assert np.linalg.norm(arm.hand_position(q) - target) <= 1e-4          # within 0.1 mm
+    assert np.all(q >= arm.position_lower) and np.all(q <= arm.position_upper)
+    assert np.abs(q - q_now).max() < 0.6      # a nearby posture, not some far IK branch
+    assert arm.root_frame == "base_link"
+
+
+@pytest.mark.parametrize("xyz, reason, fragment", [
+    ([2.0, 0.0, 0.0], "unreachable", "mm away"),
+    ([0.3, float("nan"), 0.0], "not_finite", "finite"),
+])
+def test_hand_goal_posture_rejects_with_a_reason(arm, xyz, reason, fragment):
+    from aac_ros.core.goal import hand_goal_posture
+
+    with pytest.raises(GoalRejected) as exc:
+        hand_goal_posture(arm, xyz, np.zeros(arm.n))
+    assert exc.value.reason == reason and fragment in str(exc.value)

@@ -171,6 +171,43 @@ class TestLockstep:
         assert np.abs(q - q_before).max() < MRAD
 
 
+    def test_hand_goal_reaches_the_point(self, lockstep):
+        """/aac/goal_point (PointStamped): IK in the planner, then planned like a joint goal."""
+        from aac_ros.core.model import ArmModel
+
+        stack, client, states, diags = lockstep
+        arm = ArmModel.default()
+        q_now = np.array([client.posture[j] for j in arm.joint_names])
+        target = arm.hand_position(q_now) + np.array([0.04, 0.03, 0.05])
+        start_ns = client.node.get_clock().now().nanoseconds + 300_000_000
+        ack = client.send_point(target, start_ns, frame_id="base_link", timeout=20.0)
+        assert ack is not None and ack.accepted, ack
+        assert ack.goal_id.startswith("point-") and ack.start_ns == start_ns
+        assert np.allclose([float(c) for c in ack.values["hand_target"].split()], target,
+                           atol=1e-5)
+        end_ns = start_ns + 1_000_000_000 + 300_000_000   # point_goal_duration + task window
+        _wait_robot_time(client, end_ns)
+        q = states.between(end_ns - 50_000_000, end_ns)[-1]
+        q_model = np.asarray(q)[[JOINTS.index(j) for j in arm.joint_names]]
+        miss = np.linalg.norm(arm.hand_position(q_model) - target)
+        assert miss < 1e-3, f"hand {miss * 1e3:.2f} mm from the point"
+
+    @pytest.mark.parametrize("xyz, frame, reason", [
+        ([2.0, 0.0, 0.0], "", "unreachable"),
+        ([0.3, -0.1, -0.2], "world", "unknown_frame"),
+    ])
+    def test_rejected_hand_goal_is_reported_and_arm_does_not_move(self, lockstep, xyz, frame,
+                                                                  reason):
+        stack, client, states, diags = lockstep
+        t0 = client.state_ns
+        q_before = np.asarray(states.q[-1])
+        ack = client.send_point(xyz, 0, frame_id=frame, timeout=20.0)
+        assert ack is not None and not ack.accepted
+        assert ack.values["reason"] == reason and ack.values["result"] == "rejected"
+        _wait_robot_time(client, t0 + 300_000_000)
+        q = states.between(t0, client.state_ns)
+        assert np.abs(q - q_before).max() < MRAD
+
     def test_send_goal_cli_exit_codes(self, lockstep, ros_env, python, tmp_path):
         ok = subprocess.run([python, "-m", "aac_ros.cli", "run", "send_goal", "--joints",
                              "wrist_deviation", "--positions", "0.05", "--time", "0.5"],
@@ -188,6 +225,12 @@ class TestLockstep:
         assert broken.returncode == 2
         assert broken.stderr.strip().count("\n") == 0 and str(f) in broken.stderr
         assert "Traceback" not in broken.stderr
+        far = subprocess.run([python, "-m", "aac_ros.cli", "run", "send_goal", "--point",
+                              "2,0,0"], env=ros_env, capture_output=True, text=True, timeout=60)
+        assert far.returncode == 1 and "rejected" in far.stdout and "mm away" in far.stdout
+        short = subprocess.run([python, "-m", "aac_ros.cli", "run", "send_goal", "--point",
+                                "1,2"], env=ros_env, capture_output=True, text=True, timeout=60)
+        assert short.returncode == 2 and "X,Y,Z" in short.stderr
 
 
 def test_params_file_with_wrong_type_is_one_line_error(ros_env, python, tmp_path):

@@ -172,6 +172,36 @@ def validate_goal(joint_names: Sequence[str], positions: Sequence[Sequence[float
     return Goal(goal_id=str(goal_id), targets=targets, times=t, start_time=start)
 
 
+#: The extra rejection codes of a hand goal (:func:`hand_goal_posture`, the planner's frame check)
+HAND_REASONS = ("not_finite", "unknown_frame", "unreachable")
+
+
+def hand_goal_posture(model, target_xyz: Sequence[float], q_posture: np.ndarray,
+                      tol: float = 1e-4) -> np.ndarray:
+    """Joint angles that put the hand at ``target_xyz`` (m, the model's root frame).
+
+    Inverse kinematics (:meth:`aac_ros.core.model.ArmModel.inverse_kinematics`, damped least
+    squares) preferring ``q_posture`` — the current posture, so that the arm reaches the point
+    with the least change of posture — within ``tol`` (m) and the joint limits.
+
+    Raises
+    ------
+    GoalRejected
+        ``not_finite`` for a NaN/inf coordinate; ``unreachable`` when the IK does not get the
+        hand within ``tol`` (the message gives the closest distance found).
+    """
+    from aac_ros.core.model import IKError
+
+    xyz = np.asarray(target_xyz, dtype=float)
+    if xyz.shape != (3,) or not np.isfinite(xyz).all():
+        raise GoalRejected("not_finite", f"hand target {list(np.ravel(xyz))} is not three finite "
+                           "coordinates")
+    try:
+        return model.inverse_kinematics(xyz, q_posture, tol=tol)
+    except IKError as exc:
+        raise GoalRejected("unreachable", str(exc)) from None
+
+
 # --------------------------------------------------------------------------------------------
 # Goal YAML files
 # --------------------------------------------------------------------------------------------

@@ -282,6 +282,15 @@ class ArmModel:
                                      pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
         return np.array(j[:3], dtype=np.float64)
 
+    @property
+    def root_frame(self) -> str:
+        """Name of the root link: the frame of :meth:`hand_position` and IK targets (fixed base:
+        it coincides with Pinocchio's ``universe``)."""
+        for f in self.model.frames:
+            if int(f.parentJoint) == 0 and f.type == pin.FrameType.BODY:
+                return str(f.name)
+        return "universe"
+
     def clip_to_limits(self, q) -> np.ndarray:
         """``q`` clipped to ``[position_lower, position_upper]`` (a new array)."""
         return np.clip(_vec(q, self.n, "q"), self.position_lower, self.position_upper)

@@ -24,6 +24,14 @@ For each goal:
 4. acknowledge on ``/diagnostics``: status ``aac_ros/planner/goal`` with keys ``goal_id``,
    ``result`` (accepted | rejected) and, if rejected, ``reason`` (code) — level OK and message
    ``accepted``, or level ERROR and message = the reason text (also logged).
+
+Hand goals: ``/aac/goal_point`` (``geometry_msgs/PointStamped``: the hand target in the
+model's root frame, m; ``header.frame_id`` = that frame's name or empty; ``header.stamp`` =
+start time, zero = now), reached ``point_goal_duration`` after the start. Inverse kinematics
+from the current posture (:func:`aac_ros.core.goal.hand_goal_posture`) gives the joint target,
+then the goal is validated and planned as a one-point joint goal. Acknowledged like the others
+with ``goal_id`` = ``point-<k>`` (k = 1, 2, … per planner) and the target in ``hand_target``;
+extra rejection codes ``unknown_frame`` and ``unreachable``.
 """
 from __future__ import annotations
 
@@ -32,13 +40,14 @@ import time
 
 import numpy as np
 from builtin_interfaces.msg import Duration
+from geometry_msgs.msg import PointStamped
 from rclpy.duration import Duration as RclpyDuration
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from aac_ros.core.goal import GoalRejected, validate_goal
+from aac_ros.core.goal import GoalRejected, hand_goal_posture, validate_goal
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import (ERROR, GOAL_QOS, LATCHED_QOS, OK, STATE_QOS, Diagnostics,
                                   JointStateView, LatestMessage, OnDemandSimTime, declare,
@@ -80,6 +89,10 @@ class Planner(Node):
                                   "expected trajectory on the plan topic", check=positive)
         goal_topic = declare(self, "goal_topic", "/aac/goal", "subscribed goals",
                              check=topic_name)
+        point_topic = declare(self, "goal_point_topic", "/aac/goal_point", "subscribed hand "
+                              "goals (PointStamped, the model's root frame)", check=topic_name)
+        self.point_duration = declare(self, "point_goal_duration", 1.0, "a hand goal is "
+                                      "reached this long after its start, s", check=positive)
         state_topic = declare(self, "joint_states_topic", "/joint_states", "subscribed state",
                               check=topic_name)
         policy_topic = declare(self, "policy_topic", "/aac/policy", "published policy",
@@ -121,6 +134,9 @@ class Planner(Node):
         self._latest_state = LatestMessage(self, JointState, state_topic, STATE_QOS)
         self._sim_time = OnDemandSimTime(self)
         self.create_subscription(JointTrajectory, goal_topic, self._on_goal, GOAL_QOS)
+        self.create_subscription(PointStamped, point_topic, self._on_goal_point, GOAL_QOS)
+        self.point_goals = 0
+        self.root_frame = self.model.root_frame
         self.create_timer(1.0 / diag_rate, self._publish_diagnostics, clock=steady_clock())
         self.get_logger().info(f"ready: {n} joints, task window {self.window:g} s, p_angle "
                                f"{p_angle:g}, q {q:g}, max horizon {self.max_horizon:g} s")
@@ -134,15 +150,38 @@ class Planner(Node):
     def _on_goal(self, msg: JointTrajectory) -> None:
         self.plan_id += 1
         goal_id = msg.header.frame_id or f"goal-{self.plan_id}"
+        self._accept(goal_id, msg.header.stamp, lambda: (
+            msg.joint_names, [list(p.positions) for p in msg.points],
+            [p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec for p in msg.points]))
+
+    def _on_goal_point(self, msg: PointStamped) -> None:
+        self.plan_id += 1
+        self.point_goals += 1
+        xyz = [msg.point.x, msg.point.y, msg.point.z]
+
+        def joint_goal():
+            frame = msg.header.frame_id
+            if frame not in ("", self.root_frame):
+                raise GoalRejected("unknown_frame", f"hand goal in frame {frame!r}: give it in "
+                                   f"the model's root frame {self.root_frame!r} (or leave "
+                                   "frame_id empty)")
+            target = hand_goal_posture(self.model, xyz, self._state.q)
+            return self.model.joint_names, [target.tolist()], [self.point_duration]
+
+        self._accept(f"point-{self.point_goals}", msg.header.stamp, joint_goal,
+                     {"hand_target": " ".join(f"{c:.6g}" for c in xyz)})
+
+    def _accept(self, goal_id: str, stamp, joint_goal, extra: dict | None = None) -> None:
+        """Validate (``joint_goal()`` → names, positions, times) and plan, or reject."""
         self._sim_time.update()
         now_ns = self.get_clock().now().nanoseconds
         try:
             if not self._read_state():
                 raise GoalRejected("no_state", "no joint state received yet: cannot plan")
-            start_ns = stamp_to_ns(msg.header.stamp)
+            start_ns = stamp_to_ns(stamp)
+            names, positions, times = joint_goal()
             goal = validate_goal(
-                msg.joint_names, [list(p.positions) for p in msg.points],
-                [p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec for p in msg.points],
+                names, positions, times,
                 model_joint_names=self.model.joint_names, lower=self.model.position_lower,
                 upper=self.model.position_upper, now=now_ns * 1e-9,
                 start_time=start_ns * 1e-9 if start_ns else None,
@@ -150,14 +189,14 @@ class Planner(Node):
                 window=self.window, goal_id=goal_id, step=self.dt)
             start_ns = start_ns or now_ns
         except GoalRejected as exc:
-            self._reject(goal_id, exc.reason, str(exc))
+            self._reject(goal_id, exc.reason, str(exc), extra)
             return
         try:
-            self._plan(goal, start_ns)
+            self._plan(goal, start_ns, extra)
         except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
-            self._reject(goal_id, "solver", f"planning failed: {exc}")
+            self._reject(goal_id, "solver", f"planning failed: {exc}", extra)
 
-    def _plan(self, goal, start_ns: int) -> None:
+    def _plan(self, goal, start_ns: int, extra: dict | None = None) -> None:
         from aac_ros.core.policy import Policy
         from aac_ros.core.riccati import reach_problem, solve
 
@@ -192,7 +231,7 @@ class Planner(Node):
             "start_time": f"{start_ns // 1_000_000_000}.{start_ns % 1_000_000_000:09d}",
             "start_time_ns": str(start_ns), "steps": policy.steps,
             "solve_ms": self.last_solve_ms, "delivery_wait_ms": (t2 - t1) * 1e3,
-            "publish_ms": (t3 - t2) * 1e3})])
+            "publish_ms": (t3 - t2) * 1e3, **(extra or {})})])
         self.get_logger().info(f"goal {goal.goal_id!r} accepted: plan {self.plan_id}, "
                                f"{policy.steps} steps, solved in {self.last_solve_ms:.1f} ms, "
                                f"published in {(t3 - t1) * 1e3:.1f} ms")
@@ -236,12 +275,12 @@ class Planner(Node):
             traj.points.append(pt)
         return traj
 
-    def _reject(self, goal_id: str, reason: str, text: str) -> None:
+    def _reject(self, goal_id: str, reason: str, text: str, extra: dict | None = None) -> None:
         self.rejected += 1
         self.last_result = f"{goal_id}: rejected: {text}"
         self.get_logger().error(f"goal {goal_id!r} rejected: {text}")
         self.diag.publish_many([Diagnostics.status(ACK_NAME, ERROR, text, {
-            "goal_id": goal_id, "result": "rejected", "reason": reason})])
+            "goal_id": goal_id, "result": "rejected", "reason": reason, **(extra or {})})])
 
     def close(self) -> None:
         """Destroy the helper nodes of the on-demand readers (called by ``run_node``)."""

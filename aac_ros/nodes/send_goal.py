@@ -25,6 +25,7 @@ from typing import Sequence
 
 import rclpy
 from builtin_interfaces.msg import Duration
+from geometry_msgs.msg import PointStamped
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -80,13 +81,14 @@ class GoalClient:
     """
 
     def __init__(self, node: Node, goal_topic: str = "/aac/goal",
-                 policy_topic: str = "/aac/policy",
+                 policy_topic: str = "/aac/policy", goal_point_topic: str = "/aac/goal_point",
                  state_topic: str = "/joint_states", diagnostics_topic: str = "/diagnostics",
                  on_state=None, state_depth: int = 2000) -> None:
         self.node = node
         self._executor = SingleThreadedExecutor(context=node.context)
         self._executor.add_node(node)
         self._pub = node.create_publisher(JointTrajectory, goal_topic, GOAL_QOS)
+        self._point_pub = node.create_publisher(PointStamped, goal_point_topic, GOAL_QOS)
         self._policy_topic = policy_topic
         self._acks: dict[str, Ack] = {}
         self.latest_status: dict[str, dict[str, str]] = {}  # diagnostics: name -> values
@@ -169,6 +171,26 @@ class GoalClient:
         self.wait_until(lambda: goal_id in self._acks, timeout)
         return self._acks.get(goal_id)
 
+    def send_point(self, xyz: Sequence[float], start_ns: int = 0, frame_id: str = "",
+                   timeout: float = 10.0) -> Ack | None:
+        """Publish a hand goal (the model's root frame, m) and wait for the planner's
+        acknowledgement (goal id ``point-<k>``, the first new one; None on timeout)."""
+        if self._point_pub.get_subscription_count() == 0:
+            self.wait_until(lambda: self._point_pub.get_subscription_count() > 0, timeout)
+        msg = PointStamped()
+        set_stamp_ns(msg.header.stamp, start_ns)
+        msg.header.frame_id = frame_id
+        msg.point.x, msg.point.y, msg.point.z = (float(c) for c in xyz)
+        seen = {g for g in self._acks if g.startswith("point-")}
+
+        def new_ack():
+            return next((a for g, a in self._acks.items()
+                         if g.startswith("point-") and g not in seen), None)
+
+        self._point_pub.publish(msg)
+        self.wait_until(lambda: new_ack() is not None, timeout)
+        return new_ack()
+
 
 def target_resolver(model, targets_file: str | None = None):
     """Resolver ``name -> joint angles`` for the Flash–Hogan hand targets (IK from the table's
@@ -217,6 +239,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--deg", action="store_true", help="--positions are in degrees")
     p.add_argument("--target", action="append", default=[],
                    help="named Flash-Hogan hand target (T1..T6); repeat per point")
+    p.add_argument("--point", metavar="X,Y,Z",
+                   help="a hand goal instead (m, the model's root frame; IK in the planner, "
+                        "reached after its point_goal_duration)")
     p.add_argument("--time", action="append", type=float, default=[],
                    help="time_from_start (s) of each point, one per --positions/--target")
     p.add_argument("--id", dest="goal_id", help="goal id (default: a unique one)")
@@ -232,6 +257,16 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _specs_from_args(ns: argparse.Namespace, parser: argparse.ArgumentParser) -> list[GoalSpec]:
+    if ns.point is not None:
+        if ns.file or ns.positions or ns.target or ns.time:
+            parser.error("--point is a goal of its own: no file, --positions, --target or --time")
+        try:
+            ns.point_xyz = [float(v) for v in ns.point.split(",")]
+        except ValueError:
+            ns.point_xyz = []
+        if len(ns.point_xyz) != 3:
+            parser.error(f"--point {ns.point!r}: expected X,Y,Z (three numbers, m)")
+        return []
     if ns.file:
         if ns.positions or ns.target:
             parser.error("give either a goal file or --positions/--target, not both")
@@ -309,6 +344,21 @@ def _run(node: Node, specs: list[GoalSpec], ns: argparse.Namespace) -> int:
     if not client.wait_for_planner(ns.timeout):
         print(f"send_goal: error: no planner on /aac/goal after {ns.timeout:g} s", file=sys.stderr)
         return 2
+    if ns.point is not None:
+        start_ns = 0
+        if ns.start_delay > 0 and client.wait_for_state(ns.timeout):
+            start_ns = client.state_ns + int(round(ns.start_delay * 1e9))
+        ack = client.send_point(ns.point_xyz, start_ns, timeout=ns.timeout)
+        if ack is None:
+            print(f"send_goal: error: no acknowledgement for the hand goal after {ns.timeout:g} s",
+                  file=sys.stderr)
+            return 2
+        if not ack.accepted:
+            print(f"goal {ack.goal_id}: rejected: {ack.message}")
+            return 1
+        print(f"goal {ack.goal_id}: accepted (plan {ack.values.get('plan_id', '?')}, "
+              f"start {ack.start_time:.3f} s, solved in {ack.values.get('solve_ms', '?')} ms)")
+        return 0
     # The current posture fills the joints a goal does not name, gives the joint order and
     # the robot time for delayed starts.
     if not client.wait_for_state(ns.timeout):
