@@ -32,7 +32,8 @@ def arm():
     return ArmModel.default()
 
 
-def _run(arm, integrator="rk4", midstep=True, flight=0.6):
+def _reach(arm, flight=0.6):
+    """A 7-joint reach planned from rest: (q0, target, problem, solution, X, policy, tracker)."""
     n = arm.n
     q0 = np.clip(np.array([0.3, 0.4, 0.1, 0.9, 0.2, 0.1, 0.0]), arm.position_lower, arm.position_upper)
     target = np.clip(q0 + np.array([0.4, 0.2, -0.2, 0.5, -0.3, 0.1, 0.1]),
@@ -43,6 +44,12 @@ def _run(arm, integrator="rk4", midstep=True, flight=0.6):
     policy = Policy.from_solution(solution, problem.y[:, :, 0], target, 1, start_ns=0)
     tracker = PolicyTracker(n, R.hold_gains(H))
     tracker.set_policy(policy)
+    return q0, target, problem, solution, X, policy, tracker
+
+
+def _run(arm, integrator="rk4", midstep=True, flight=0.6):
+    n = arm.n
+    q0, target, problem, solution, X, policy, tracker = _reach(arm, flight)
     torque = TorqueMap(arm, midstep_dt=H if midstep else 0.0)
     sim = Simulator(arm, dt=H, integrator=integrator, q0=q0, joint_limit_stop=False)
     T = policy.steps
@@ -111,15 +118,7 @@ def test_continuous_feedback_linearisation_follows_the_plan_exactly(arm):
     n = arm.n
     pm = arm.model
     pd = pm.createData()
-    q0 = np.clip(np.array([0.3, 0.4, 0.1, 0.9, 0.2, 0.1, 0.0]), arm.position_lower, arm.position_upper)
-    target = np.clip(q0 + np.array([0.4, 0.2, -0.2, 0.5, -0.3, 0.1, 0.1]),
-                     arm.position_lower, arm.position_upper)
-    problem = R.reach_problem(target[None], [0.6], dt=H, window=0.3)
-    solution = R.solve(problem)
-    X = solution.expected_trajectory(np.concatenate([q0, np.zeros(2 * n)]))
-    policy = Policy.from_solution(solution, problem.y[:, :, 0], target, 1, start_ns=0)
-    tracker = PolicyTracker(n, R.hold_gains(H))
-    tracker.set_policy(policy)
+    q0, target, _, _, X, policy, tracker = _reach(arm)
 
     def accel(q, v, u):  # forward dynamics of the feedback-linearised torque
         return pin.aba(pm, pd, q, v, pin.rnea(pm, pd, q, v, u).copy())
