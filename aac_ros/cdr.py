@@ -1,5 +1,5 @@
 r"""Decoders of the two 1 kHz messages straight from their CDR bytes (no rclpy, no allocation),
-and an encoder for the command.
+and encoders for the 1 kHz messages the nodes publish.
 
 The controller receives ``sensor_msgs/JointState`` and the simulator
 ``std_msgs/Float64MultiArray`` a thousand times a second. rclpy turns each into a Python
@@ -15,8 +15,10 @@ elements. The variable part before the float arrays (frame id, joint names; Mult
 dimensions) is parsed once and then only compared byte for byte; any change re-parses.
 Anything else (big-endian, truncated, other lengths) is refused (``decode`` returns False)
 and the caller falls back to the regular deserialiser. ``test/test_cdr.py`` checks the decoders
-against ``rclpy.serialization.serialize_message`` output. :class:`Float64ArrayEncoder` writes
-the controller's command into a buffer laid out once by rclpy and publishes the bytes.
+against ``rclpy.serialization.serialize_message`` output. The encoders
+(:class:`Float64ArrayEncoder` for the controller's command, :class:`JointStateEncoder` and
+:class:`ClockEncoder` for the sim) write into the bytes of a template serialised once by rclpy
+— only numbers change — and the node publishes those bytes (rclpy's ``publish_raw``).
 """
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ from collections.abc import Sequence
 import numpy as np
 
 _U32 = struct.Struct("<I")
+_STAMP = struct.Struct("<iI")
 _PAYLOAD = 4  # encapsulation header; CDR alignment is relative to the byte after it
 
 
@@ -68,9 +71,7 @@ class JointStateDecoder:
     """
 
     def __init__(self, joint_names: Sequence[str]) -> None:
-        from aac_ros.core.tick import NOT_DECODED, decode_joint_state  # numba: controller only
-
-        self._kernel, self._not_decoded = decode_joint_state, NOT_DECODED
+        self._kernel = None  # the compiled reader, imported on first use (numba)
         self.joint_names = list(joint_names)
         n = len(self.joint_names)
         self.q = np.zeros(n)
@@ -98,6 +99,10 @@ class JointStateDecoder:
     def decode(self, data: bytes) -> bool:
         """Read stamp, θ and θ̇ from ``data``; False if the bytes are not a usable JointState
         (then nothing is changed). One compiled call unless the layout changed."""
+        if self._kernel is None:
+            from aac_ros.core.tick import NOT_DECODED, decode_joint_state
+
+            self._kernel, self._not_decoded = decode_joint_state, NOT_DECODED
         stamp = self._kernel(data, self._prefix, self._layout, self._index, self._scratch_u8,
                              self.q, self.v) if self._layout[0] >= 0 else self._not_decoded
         if stamp == self._not_decoded:
@@ -130,7 +135,8 @@ class JointStateDecoder:
             vel = _align(o + 4, 8) if n_vel else o + 4
             o = _align(vel + 8 * n_vel, 4)
             (n_eff,) = _U32.unpack_from(data, o)
-            end = (_align(o + 4, 8) if n_eff else o + 4) + 8 * n_eff
+            eff = _align(o + 4, 8) if n_eff else o + 4
+            end = eff + 8 * n_eff
         except (struct.error, ValueError, UnicodeDecodeError):
             return False
         # rclpy's serialize_message pads the end to a multiple of 4/8; DDS-delivered bytes not
@@ -143,6 +149,7 @@ class JointStateDecoder:
         self.names = names
         self._index[:] = index
         self._layout[:] = (len(data), count, pos, vel, vel_count)
+        self._effort_at, self._efforts = eff, n_eff
         self._prefix = np.frombuffer(data, np.uint8, prefix_end - 12, 12).copy()
         self._scratch = np.zeros(2 * count)            # float64: 8-byte aligned
         self._scratch_u8 = self._scratch.view(np.uint8)
@@ -234,4 +241,56 @@ class Float64ArrayEncoder:
 
     def payload(self) -> bytes:
         """The message's CDR bytes as they are now (a copy)."""
+        return bytes(self._buf)
+
+
+def _set_stamp(buf: bytearray, offset: int, t_ns: int) -> None:
+    sec, nanosec = divmod(int(t_ns), 1_000_000_000)
+    _STAMP.pack_into(buf, offset, sec, nanosec)
+
+
+class JointStateEncoder:
+    """``sensor_msgs/JointState`` with fixed names (and frame) → its CDR bytes, in place.
+
+    Attributes
+    ----------
+    position, velocity, effort : ndarray, shape (n,)
+        Writable float64 views of the three arrays in the buffer (message order).
+    """
+
+    def __init__(self, template) -> None:
+        from rclpy.serialization import serialize_message
+
+        raw = serialize_message(template)
+        layout = JointStateDecoder(list(template.name))
+        if not layout._parse(raw) or layout._efforts != len(template.name):  # pragma: no cover
+            raise ValueError("a JointState template needs names, positions, velocities and "
+                             "efforts of one length")
+        self._buf = bytearray(raw)
+        size, m, pos, vel = (int(v) for v in layout._layout[:4])
+        self.position = np.frombuffer(self._buf, np.float64, m, pos)
+        self.velocity = np.frombuffer(self._buf, np.float64, m, vel)
+        self.effort = np.frombuffer(self._buf, np.float64, m, layout._effort_at)
+
+    def set_stamp_ns(self, t_ns: int) -> None:
+        """Write ``header.stamp`` (integer nanoseconds)."""
+        _set_stamp(self._buf, 4, t_ns)
+
+    def payload(self) -> bytes:
+        """The message's CDR bytes as they are now (a copy)."""
+        return bytes(self._buf)
+
+
+class ClockEncoder:
+    """``rosgraph_msgs/Clock`` → its CDR bytes (the 12 bytes of one stamp)."""
+
+    def __init__(self) -> None:
+        from rclpy.serialization import serialize_message
+        from rosgraph_msgs.msg import Clock
+
+        self._buf = bytearray(serialize_message(Clock()))
+
+    def payload(self, t_ns: int) -> bytes:
+        """The bytes of ``Clock(clock = t_ns)``."""
+        _set_stamp(self._buf, 4, t_ns)
         return bytes(self._buf)

@@ -8,7 +8,8 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from aac_ros.cdr import Float64ArrayDecoder, Float64ArrayEncoder, JointStateDecoder
+from aac_ros.cdr import (ClockEncoder, Float64ArrayDecoder, Float64ArrayEncoder,
+                         JointStateDecoder, JointStateEncoder)
 
 
 def _joint_state(names, frame="", sec=12, nsec=345_678_901, effort=True, seed=0):
@@ -101,3 +102,28 @@ def test_float64_array_encoder_equals_rclpy(labels, n):
         assert enc.payload() == serialize_message(m)            # byte for byte
         back = deserialize_message(enc.payload(), Float64MultiArray)
         assert back.layout.data_offset == key and list(back.data) == values.tolist()
+
+
+@pytest.mark.parametrize("names, frame", [(["a"], ""), ([f"joint_{i}" for i in range(7)], "xyz"),
+                                          (["x" * 13, "y" * 6, "z"], "fr")])
+def test_joint_state_encoder_equals_rclpy(names, frame):
+    template = _joint_state(names, frame)
+    enc = JointStateEncoder(template)
+    for seed, t_ns in enumerate((0, 12_345_678_901, -3 * 10 ** 9 + 7)):
+        m = _joint_state(names, frame, seed=seed + 1)
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(t_ns, 1_000_000_000)
+        enc.set_stamp_ns(t_ns)
+        enc.position[:] = m.position
+        enc.velocity[:] = m.velocity
+        enc.effort[:] = m.effort
+        assert enc.payload() == serialize_message(m)            # byte for byte
+
+
+def test_clock_encoder_equals_rclpy():
+    from rosgraph_msgs.msg import Clock
+
+    enc = ClockEncoder()
+    for t_ns in (0, 1, 10 ** 9 + 5, 86_400 * 10 ** 9 + 999_999_999):
+        m = Clock()
+        m.clock.sec, m.clock.nanosec = divmod(t_ns, 1_000_000_000)
+        assert enc.payload(t_ns) == serialize_message(m)

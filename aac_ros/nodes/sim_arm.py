@@ -42,12 +42,12 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from aac_ros.cdr import Float64ArrayDecoder
+from aac_ros.cdr import ClockEncoder, Float64ArrayDecoder, JointStateEncoder
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import (ERROR, OK, STATE_PUB_QOS, STATE_QOS, WARN, Diagnostics, declare,
                                   declare_cpu_affinity, declare_realtime_priority, load_model,
-                                  non_negative, one_of, positive, run_node, set_stamp_ns,
-                                  stamp_key, steady_clock, topic_name)
+                                  non_negative, one_of, positive, run_node, stamp_key_ns,
+                                  steady_clock, topic_name)
 
 
 LATENCY_RING = 4096  # realtime: state → command latencies kept for the statistics
@@ -122,15 +122,12 @@ class SimArm(Node):
         self._safe_acc = np.zeros(n)
         self._t_ns = 0
         self._dt_ns = int(round(self.dt * 1e9))
-        self._js = JointState()
-        self._js.name = list(self.model.joint_names)
-        self._js.position = [0.0] * n
-        self._js.velocity = [0.0] * n
-        self._js.effort = [0.0] * n
-        self._pos = np.frombuffer(self._js.position, dtype=np.float64)
-        self._vel = np.frombuffer(self._js.velocity, dtype=np.float64)
-        self._eff = np.frombuffer(self._js.effort, dtype=np.float64)
-        self._clock_msg = Clock()
+        # /joint_states and /clock are written into their CDR bytes and published raw
+        js = JointState()
+        js.name = list(self.model.joint_names)
+        js.position = js.velocity = js.effort = [0.0] * n
+        self._js = JointStateEncoder(js)
+        self._clock_enc = ClockEncoder()  # (not _clock: rclpy.Node keeps its clock there)
         self._waiting_key = -1
 
         # Counters for /diagnostics.
@@ -190,16 +187,16 @@ class SimArm(Node):
     def _publish_state(self) -> None:
         js = self._js
         if self.mode == "lockstep":
-            set_stamp_ns(self._clock_msg.clock, self._t_ns)
-            self._clock_pub.publish(self._clock_msg)
-            set_stamp_ns(js.header.stamp, self._t_ns)
+            t_ns = self._t_ns
+            self._clock_pub.publish(self._clock_enc.payload(t_ns))
         else:
-            js.header.stamp = self.get_clock().now().to_msg()
-        self._pos[:] = self.sim.q
-        self._vel[:] = self.sim.v
-        self._eff[:] = self.sim.last_tau
-        self._waiting_key = stamp_key(js.header.stamp)
-        self._state_pub.publish(js)
+            t_ns = self.get_clock().now().nanoseconds
+        js.set_stamp_ns(t_ns)
+        js.position[:] = self.sim.q
+        js.velocity[:] = self.sim.v
+        js.effort[:] = self.sim.last_tau
+        self._waiting_key = stamp_key_ns(t_ns)
+        self._state_pub.publish(js.payload())
         self._published_ns = time.monotonic_ns()  # realtime: state → command latency
 
     # ---- commands ---------------------------------------------------------------------------
