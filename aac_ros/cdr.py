@@ -82,6 +82,7 @@ class JointStateDecoder:
         # bytes, [size, m, position offset, velocity offset, velocity count offset]
         self._prefix = np.zeros(0, np.uint8)
         self._layout = np.full(5, -1, dtype=np.int64)
+        self._effort_at = self._efforts = 0  # effort array offset and length (the encoder's)
         self._scratch = np.zeros(0)
         self._scratch_u8 = self._scratch.view(np.uint8)
         self._index = np.zeros(n, dtype=np.intp)

@@ -134,9 +134,9 @@ class Planner(Node):
         self._latest_state = LatestMessage(self, JointState, state_topic, STATE_QOS)
         self._sim_time = OnDemandSimTime(self)
         self.create_subscription(JointTrajectory, goal_topic, self._on_goal, GOAL_QOS)
+        self.point_goals = 0                     # hand goals received (their ids: point-<k>)
+        self.root_frame = self.model.root_frame  # the frame hand goals are given in
         self.create_subscription(PointStamped, point_topic, self._on_goal_point, GOAL_QOS)
-        self.point_goals = 0
-        self.root_frame = self.model.root_frame
         self.create_timer(1.0 / diag_rate, self._publish_diagnostics, clock=steady_clock())
         self.get_logger().info(f"ready: {n} joints, task window {self.window:g} s, p_angle "
                                f"{p_angle:g}, q {q:g}, max horizon {self.max_horizon:g} s")
