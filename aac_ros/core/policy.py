@@ -25,6 +25,10 @@ off the three per-joint columns — a separable problem such as the paper's reac
 sweep is per joint anyway): the same policy, exactly, in a quarter of the size for 7 joints
 (0.44 MB instead of 1.75 MB for a 1.3 s plan). Coupled problems use version 1.
 
+A message with ``T = 0`` is a **cancel** (:meth:`Policy.cancel`): no rows; the controller drops
+its plan and holds the posture it is in. The planner publishes one when its clock restarts,
+so that a late controller never receives the plan of an earlier run.
+
 ``layout.data_offset = H`` and ``layout.dim = [("step", T, T·n·C), ("joint", n, n·C),
 ("coefficient", C, C)]`` — the standard row-major MultiArray description of the block after the
 header.
@@ -84,6 +88,18 @@ class Policy:
     @property
     def n(self) -> int:
         return self.w1.shape[1]
+
+    @property
+    def is_cancel(self) -> bool:
+        """Whether this is a cancel message (no steps: drop the plan, hold the posture)."""
+        return self.steps == 0
+
+    @classmethod
+    def cancel(cls, plan_id: int, n: int, start_ns: int = 0) -> "Policy":
+        """A cancel message for ``n`` joints: ``T = 0`` steps (see the module docstring)."""
+        return cls(int(plan_id), int(start_ns // 1_000_000_000), int(start_ns % 1_000_000_000),
+                   1e-3, np.zeros((0, n)), np.zeros((0, n, 3 * n)), np.zeros((0, n)),
+                   np.zeros(0), np.zeros(n))
 
     @property
     def steps(self) -> int:
@@ -188,7 +204,7 @@ class Policy:
         version, plan_id, sec, nsec, dt, n, T, C = data[:HEADER_FIXED]
         if version not in (FORMAT_VERSION, FORMAT_VERSION_PER_JOINT):
             raise ValueError(f"unsupported policy format version {version}")
-        if not (n >= 1 and T >= 1 and n == int(n) and T == int(T)):
+        if not (n >= 1 and T >= 0 and n == int(n) and T == int(T)):
             raise ValueError(f"bad policy dimensions n={n}, T={T}")
         n, T = int(n), int(T)
         per_joint = version == FORMAT_VERSION_PER_JOINT
