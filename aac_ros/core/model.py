@@ -13,7 +13,10 @@ human arm: shoulder at the origin, x forward, y left, z up, gravity −z).
 """
 from __future__ import annotations
 
+import math
 import os
+import sys
+import tempfile
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -53,11 +56,16 @@ def _vec(x, n: int, what: str) -> np.ndarray:
     return a
 
 
-def _read_urdf(path: Path) -> tuple[str, list[str]]:
-    """Read a URDF file; turn ``continuous`` joints into ``revolute`` ones with infinite range.
+def _read_urdf(path: Path, locked: frozenset[str] = frozenset(),
+               ) -> tuple[str, list[str], frozenset[str]]:
+    """Read and check a URDF file; turn ``continuous`` joints into ``revolute`` ones.
 
-    Returns the (possibly rewritten) XML text and the names of the continuous joints. A file
-    that is missing or not well-formed XML raises :class:`UserError` naming the file.
+    Returns the (possibly rewritten) XML text, the names of the continuous joints (their
+    range becomes infinite once Pinocchio has built the model) and the names of the links
+    without ``<inertial>``. A file that is missing, not
+    well-formed XML or physically invalid (see :func:`_check_links`, :func:`_check_joints`;
+    joints in ``locked`` are not checked for limits) raises :class:`UserError` naming the file
+    and the link or joint.
     """
     try:
         text = path.read_text(encoding="utf-8")
@@ -69,6 +77,11 @@ def _read_urdf(path: Path) -> tuple[str, list[str]]:
         raise UserError(f"URDF file {str(path)!r} is not valid XML: {exc}") from None
     if root.tag != "robot":
         raise UserError(f"URDF file {str(path)!r}: root element is <{root.tag}>, not <robot>")
+    try:
+        _check_links(root)
+        _check_joints(root, locked)
+    except ValueError as exc:
+        raise UserError(f"URDF file {str(path)!r}: {exc}") from None
     continuous: list[str] = []
     for joint in root.iter("joint"):
         if joint.get("type") == "continuous":
@@ -84,7 +97,190 @@ def _read_urdf(path: Path) -> tuple[str, list[str]]:
             limit.set("velocity", limit.get("velocity", "0"))
     if continuous:
         text = ET.tostring(root, encoding="unicode")
-    return text, continuous
+    massless = frozenset(link.get("name", "?") for link in root.findall("link")
+                         if link.find("inertial") is None)
+    return text, continuous, massless
+
+
+#: Relative slack of the inertia checks (URDF files print inertias rounded to a few digits).
+_INERTIA_RTOL = 1e-3
+#: A pivot of M(q)'s Cholesky factorisation below this fraction of its diagonal entry: singular.
+_SINGULAR_RTOL = 1e-9
+
+
+def _number(elem: ET.Element, attr: str, what: str, default: str | None = None) -> float:
+    """``float(elem.get(attr))``; ValueError naming ``what`` if it is missing or not finite."""
+    text = elem.get(attr, default)
+    if text is None:
+        raise ValueError(f"{what}: no {attr}")
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"{what}: {attr} {text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{what}: {attr} {text!r} is not finite")
+    return value
+
+
+def _check_links(root: ET.Element) -> None:
+    """Every ``<inertial>`` is physical; ValueError naming the link otherwise.
+
+    Mass finite and >= 0; the inertia tensor (about the centre of mass) finite, symmetric
+    positive semi-definite and its principal moments satisfy the triangle inequality
+    ``I1 + I2 >= I3`` (within :data:`_INERTIA_RTOL` of the largest, for rounded files). A zero
+    tensor (a massless placeholder link or a point mass, common in real URDFs on fixed joints)
+    is accepted: whether the *moving* parts have inertia is checked on the built model
+    (:func:`_check_dynamics`). A link without ``<inertial>`` is massless (Pinocchio gives it
+    mass 0).
+    """
+    for link in root.findall("link"):
+        inertial = link.find("inertial")
+        if inertial is None:
+            continue
+        what = f"link {link.get('name', '?')!r}"
+        mass_el, inertia_el = inertial.find("mass"), inertial.find("inertia")
+        if mass_el is None:
+            raise ValueError(f"{what}: <inertial> has no <mass>")
+        if inertia_el is None:
+            raise ValueError(f"{what}: <inertial> has no <inertia>")
+        mass = _number(mass_el, "value", f"{what}: mass")
+        if mass < 0:
+            raise ValueError(f"{what}: mass {mass:g} kg is negative")
+        origin = inertial.find("origin")
+        if origin is not None:
+            for attr in ("xyz", "rpy"):
+                parts = origin.get(attr, "0 0 0").split()
+                try:
+                    ok = len(parts) == 3 and all(math.isfinite(float(x)) for x in parts)
+                except ValueError:
+                    ok = False
+                if not ok:
+                    raise ValueError(f"{what}: inertial origin {attr}={origin.get(attr)!r} is not "
+                                     "three finite numbers")
+        i = {k: _number(inertia_el, k, f"{what}: inertia", "0")
+             for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")}
+        tensor = np.array([[i["ixx"], i["ixy"], i["ixz"]], [i["ixy"], i["iyy"], i["iyz"]],
+                           [i["ixz"], i["iyz"], i["izz"]]])
+        moments = np.linalg.eigvalsh(tensor)  # ascending
+        slack = _INERTIA_RTOL * max(abs(moments[-1]), abs(moments[0]))
+        if moments[0] < -slack:
+            raise ValueError(
+                f"{what}: inertia matrix is not positive definite (principal moments "
+                f"{', '.join(f'{m:.4g}' for m in moments)} kg m^2)")
+        if moments[0] + moments[1] < moments[2] - slack:
+            raise ValueError(
+                f"{what}: inertia is not physical: principal moments "
+                f"{', '.join(f'{m:.4g}' for m in moments)} kg m^2 violate the triangle "
+                f"inequality I1 + I2 >= I3")
+
+
+def _check_joints(root: ET.Element, locked: frozenset[str]) -> None:
+    """Limits of the revolute / continuous / prismatic joints that are not ``locked``.
+
+    ``<limit>`` with a finite ``effort`` > 0 N·m (the torque the actuator can give: the
+    controller saturates at it and the simulator clips to it), finite ``lower <= upper``
+    (revolute, prismatic) and a finite ``velocity`` >= 0. ValueError naming the joint.
+    """
+    for joint in root.findall("joint"):
+        kind, name = joint.get("type"), joint.get("name", "?")
+        if kind not in ("revolute", "continuous", "prismatic") or name in locked:
+            continue
+        what = f"joint {name!r}"
+        limit = joint.find("limit")
+        if limit is None:
+            raise ValueError(f"{what}: no <limit> (an effort limit is required)")
+        if limit.get("effort") is None:
+            raise ValueError(f"{what}: <limit> has no effort (N m)")
+        effort = _number(limit, "effort", f"{what}: limit")
+        if effort <= 0:
+            raise ValueError(f"{what}: effort limit {effort:g} N m must be > 0")
+        velocity = _number(limit, "velocity", f"{what}: limit", "0")
+        if velocity < 0:
+            raise ValueError(f"{what}: velocity limit {velocity:g} must be >= 0")
+        if kind != "continuous":
+            lower = _number(limit, "lower", f"{what}: limit", "0")
+            upper = _number(limit, "upper", f"{what}: limit", "0")
+            if lower > upper:
+                raise ValueError(f"{what}: lower limit {lower:g} > upper limit {upper:g}")
+
+
+def _check_dynamics(model: pin.Model, massless: frozenset[str] = frozenset()) -> None:
+    """Every joint moves mass, and ``M(q)`` is positive definite; ValueError naming the joint.
+
+    A joint whose subtree has no mass and no inertia (``massless``: the links without
+    ``<inertial>``, named as such in the message) would get an infinite acceleration
+    from any torque. Intermediate massless links are fine as long as the subtree they carry
+    has inertia; :math:`M(q)` is then factorised at the neutral posture and at a few
+    deterministic pseudo-random postures within the limits: a pivot below
+    :data:`_SINGULAR_RTOL` times its diagonal entry means that joint's motion is not resisted
+    by any inertia independently of the joints before it (e.g. a point mass on its axis).
+    """
+    subtree_links: dict[int, list[str]] = {j: [] for j in range(1, model.njoints)}
+    for f in model.frames:
+        if f.type == pin.FrameType.BODY and int(f.parentJoint) > 0:
+            for j in range(1, model.njoints):
+                if int(f.parentJoint) in model.subtrees[j]:
+                    subtree_links[j].append(str(f.name))
+    for j in range(1, model.njoints):
+        body = [model.inertias[k] for k in model.subtrees[j]]
+        if all(b.mass == 0 and not np.any(b.inertia) for b in body):
+            links = subtree_links[j]
+            how = ", ".join(f"{name!r}" + (" (no <inertial>)" if name in massless else "")
+                            for name in links)
+            raise ValueError(f"joint {model.names[j]!r} moves no mass: its link(s) {how} have "
+                             "zero mass and inertia")
+    data = model.createData()
+    lo = np.where(np.isfinite(model.lowerPositionLimit), model.lowerPositionLimit, -np.pi)
+    hi = np.where(np.isfinite(model.upperPositionLimit), model.upperPositionLimit, np.pi)
+    rng = np.random.default_rng(2024)
+    postures = [np.clip(pin.neutral(model), lo, hi)] + [rng.uniform(lo, hi) for _ in range(8)]
+    chol = np.zeros((model.nv, model.nv))
+    for q in postures:
+        m = pin.crba(model, data, q)
+        m = np.triu(m) + np.triu(m, 1).T
+        scale = float(np.diag(m).max())
+        for k in range(model.nv):  # Cholesky without pivoting: pivot k is what joint k adds
+            pivot = m[k, k] - chol[k, :k] @ chol[k, :k]
+            if not (pivot > _SINGULAR_RTOL * m[k, k] and m[k, k] > 1e-12 * scale):
+                raise ValueError(
+                    f"joint {model.names[k + 1]!r}: the joint-space inertia matrix M(q) is "
+                    f"singular at q = [{', '.join(f'{x:.3g}' for x in q)}] (no inertia resists "
+                    "this joint independently of the joints before it; give the links it "
+                    "moves mass and inertia off its axis)")
+            chol[k, k] = math.sqrt(pivot)
+            chol[k + 1:, k] = (m[k + 1:, k] - chol[k + 1:, :k] @ chol[k, :k]) / chol[k, k]
+
+
+def _build_model(text: str, path: Path) -> pin.Model:
+    """``pinocchio.buildModelFromXML`` with urdfdom's console messages caught.
+
+    urdfdom prints its complaints ("Error: ... at line 176 in joint.cpp") to file descriptor 2
+    and Pinocchio then raises a generic error — or, for some (a bad ``<inertial>``), carries
+    on without the element. Both become one :class:`UserError` naming the file and urdfdom's
+    first complaint; anything else it printed is passed on to stderr.
+    """
+    sys.stderr.flush()
+    with tempfile.TemporaryFile() as log:
+        saved = os.dup(2)
+        os.dup2(log.fileno(), 2)
+        try:
+            model, failure = pin.buildModelFromXML(text), None
+        except (ValueError, RuntimeError) as exc:
+            model, failure = None, exc
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        log.seek(0)
+        printed = log.read().decode("utf-8", errors="replace")
+    complaints = [ln.strip()[len("Error:"):].strip() for ln in printed.splitlines()
+                  if ln.strip().startswith("Error:")]
+    if failure is None and not complaints:
+        if printed:
+            sys.stderr.write(printed)
+        return model
+    first = complaints[0] if complaints else (" ".join(str(failure).split())
+                                              or type(failure).__name__)
+    raise UserError(f"URDF file {str(path)!r} does not parse: {first}")
 
 
 def _damped_step(jac: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:
@@ -108,7 +304,8 @@ class ArmModel:
     position_lower, position_upper : ndarray, shape (n,)
         Joint position limits (rad) from the URDF; ±inf for continuous joints.
     effort_limit : ndarray, shape (n,)
-        Torque limits (N·m) from the URDF; ``inf`` where the URDF gives 0 (no limit).
+        Torque limits (N·m) from the URDF (finite and > 0: :meth:`from_urdf` requires them;
+        ``inf`` where a ``pinocchio.Model`` given directly has 0).
     velocity_limit : ndarray, shape (n,)
         Velocity limits (rad/s) from the URDF; ``inf`` where the URDF gives 0.
     hand_frame : str
@@ -170,18 +367,19 @@ class ArmModel:
         Raises
         ------
         UserError
-            The file is missing or does not parse as a URDF (the message names the file).
+            The file is missing, does not parse as a URDF or describes an arm that cannot be
+            simulated or controlled: a link with a negative or non-finite mass or a
+            non-physical inertia, a joint without a finite effort limit > 0 or with
+            lower > upper, a joint that moves no mass, a singular M(q) (see
+            :func:`_check_links`, :func:`_check_joints`, :func:`_check_dynamics`; the message
+            names the file and the link or joint).
         ValueError
             The model has non-revolute joints that are not locked, an unknown locked joint or
             an unknown ``hand_frame``.
         """
         p = Path(path)
-        text, continuous = _read_urdf(p)
-        try:
-            model = pin.buildModelFromXML(text)
-        except (ValueError, RuntimeError) as exc:
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise UserError(f"URDF file {str(p)!r} does not parse: {first}") from None
+        text, continuous, massless = _read_urdf(p, frozenset(locked_joints or ()))
+        model = _build_model(text, p)
         for name in continuous:
             if model.existJointName(name):
                 j = model.joints[model.getJointId(name)]
@@ -205,7 +403,12 @@ class ArmModel:
                     q_ref[j.idx_q] = float(value)
                 ids.append(jid)
             model = pin.buildReducedModel(model, ids, q_ref)
-        return cls(model, hand_frame, source=str(p))
+        arm = cls(model, hand_frame, source=str(p))
+        try:
+            _check_dynamics(model, massless)
+        except ValueError as exc:
+            raise UserError(f"URDF file {str(p)!r}: {exc}") from None
+        return arm
 
     @classmethod
     def default(cls) -> "ArmModel":

@@ -28,6 +28,24 @@ Modes (parameter ``mode``):
     damping, ``τ = g(θ) − d·M(θ)·θ̇`` (a damping *rate* d in 1/s, so that the decay is the same
     on heavy and light joints and the explicit integrator stays stable; clipped to the effort limits) — and reported on
     ``/diagnostics`` (level WARN, ``safe_action: true``) until commands come back.
+
+Bad commands are never integrated:
+
+* A command with a NaN or infinite torque is refused and counted (``nonfinite_commands``);
+  /diagnostics reports level ERROR, ``reason: nonfinite_command``, until a finite command
+  arrives (then the count stays in the values and the message, level WARN). In ``realtime``
+  the safe action is applied from the next tick on (the last finite torque is not held: a
+  controller that computed NaN is not trusted). In ``lockstep`` the sim does not step: sim
+  time stands still at the state the command answered (nothing moves, which is the safe
+  action in sim time) and the sim keeps waiting for a finite command *for that state*; the
+  watchdog re-publishes the state every ``lockstep_timeout`` so a recovered controller can
+  answer it.
+* A finite torque beyond the URDF effort limit is clipped to the limit before integration,
+  as a motor saturates (the published ``effort`` is the applied, clipped torque), and the
+  command is counted (``clipped_commands``; level WARN).
+* A command of the wrong length is counted (``bad_commands``; level ERROR) and ignored.
+* If the integration diverges nevertheless (``FloatingPointError``) the sim stops stepping
+  and reports ERROR ``stopped: ...`` (``reason: diverged``).
 """
 from __future__ import annotations
 
@@ -120,6 +138,7 @@ class SimArm(Node):
         self._tau = np.zeros(n)
         self._zeros = np.zeros(n)
         self._safe_acc = np.zeros(n)
+        self._check = np.zeros(n, dtype=bool)  # command checks (finite, clipped)
         self._t_ns = 0
         self._dt_ns = int(round(self.dt * 1e9))
         # /joint_states and /clock are written into their CDR bytes and published raw
@@ -135,6 +154,9 @@ class SimArm(Node):
         self.republished = 0
         self.stale_commands = 0
         self.bad_commands = 0
+        self.nonfinite_commands = 0
+        self.nonfinite_active = False  # the last command was refused as non-finite
+        self.clipped_commands = 0
         self.late_commands = 0
         self.missing_commands = 0
         self.overruns = 0
@@ -205,6 +227,9 @@ class SimArm(Node):
         if not dec.decode(raw) and not self._decode_slowly(raw):
             self.bad_commands += 1
             return
+        if not np.isfinite(dec.data, out=self._check).all():
+            self._refuse_nonfinite()
+            return
         if dec.data_offset != self._waiting_key:
             if self.mode == "lockstep":  # an answer to another state: ignore
                 self.stale_commands += 1
@@ -219,7 +244,10 @@ class SimArm(Node):
                     self.answered_within_dt += 1
             self._answered = True
         self._last_command_tick = self.ticks  # any valid command: the controller is alive
-        self._tau[:] = dec.data
+        self._apply_command(dec.data)
+        if self.nonfinite_active:  # a finite command again: the fault is over
+            self.nonfinite_active = False
+            self._publish_diagnostics()
         if self.mode == "lockstep":
             self._waiting_key = -1
             if not self._step():
@@ -229,6 +257,29 @@ class SimArm(Node):
             if self._pace_ns:
                 self._pace()
             self._publish_state()
+
+    def _apply_command(self, tau: np.ndarray) -> None:
+        """Take a finite command: clipped to the effort limits into the held torque."""
+        lim = self.effort_limit
+        np.clip(tau, -lim, lim, out=self._tau)
+        if np.not_equal(self._tau, tau, out=self._check).any():
+            self.clipped_commands += 1  # a motor saturates; counted, reported as WARN
+
+    def _refuse_nonfinite(self) -> None:
+        """A command with NaN/inf: never integrated (see the module docstring).
+
+        Realtime: ``nonfinite_active`` makes the next ticks apply the safe action. Lockstep:
+        no step; the state stays the one waited on (``_waiting_key``), the watchdog
+        re-publishes it. The first refusal is reported at once (ERROR).
+        """
+        self.nonfinite_commands += 1
+        if not self.nonfinite_active:
+            self.nonfinite_active = True
+            self.get_logger().error(
+                "refused a command with a non-finite torque (NaN/inf): "
+                + ("holding the state until a finite command for it arrives"
+                   if self.mode == "lockstep" else "safe action until a finite command arrives"))
+            self._publish_diagnostics()
 
     def _decode_slowly(self, raw: bytes) -> bool:
         """The regular deserialiser, for what the CDR fast path refuses (e.g. big-endian)."""
@@ -275,7 +326,7 @@ class SimArm(Node):
         if self.ticks > 0 and not self._answered:
             self.missing_commands += 1
         self._answered = False
-        if (self._last_command_tick < 0
+        if (self._last_command_tick < 0 or self.nonfinite_active
                 or self.ticks - self._last_command_tick >= self._timeout_ticks):
             # Safe action: gravity compensation + joint damping (allocates; fault path only).
             np.multiply(self.sim.v, -self.safe_damping, out=self._safe_acc)
@@ -317,23 +368,40 @@ class SimArm(Node):
         wall = time.perf_counter()
         rate = (self.ticks - self._ticks0) / max(wall - self._wall0, 1e-9)
         self._wall0, self._ticks0 = wall, self.ticks
+        reason = ""  # what is wrong now, for programs (as the planner's rejections)
         if self.mode == "lockstep":
             level, message = OK, "lockstep: running" if self.ticks else "lockstep: waiting for commands"
         elif self.safe_active:
-            level = WARN
+            level, reason = WARN, "no_command"
             message = (f"realtime: safe action (gravity compensation + damping), no command "
                        f"for {self.command_timeout:g} s")
         else:
             level, message = OK, "realtime: running"
+        if self.nonfinite_active:
+            level, reason = ERROR, "nonfinite_command"
+            message = (f"{self.mode}: refused a command with a non-finite torque (NaN/inf); "
+                       + (f"holding the state at t = {self._t_ns * 1e-9:.3f} s until a finite "
+                          "command for it arrives" if self.mode == "lockstep" else
+                          "safe action (gravity compensation + damping) until a finite command "
+                          "arrives"))
+        elif self.nonfinite_commands:
+            level = max(level, WARN)
+            message = f"{message}; {self.nonfinite_commands} non-finite commands refused"
+        if self.clipped_commands:
+            level = max(level, WARN)
+            message = f"{message}; {self.clipped_commands} commands clipped to the effort limits"
         if self.diverged:
-            level, message = ERROR, f"stopped: {self.diverged}"
+            level, message, reason = ERROR, f"stopped: {self.diverged}", "diverged"
         elif self.bad_commands:
             level, message = ERROR, f"{message}; {self.bad_commands} commands of wrong length"
+            reason = reason or "bad_command"
         values: dict[str, Any] = {
             "mode": self.mode, "sim_time": self._t_ns * 1e-9 if self.mode == "lockstep"
             else self.sim.t, "ticks": self.ticks, "rate_hz": rate,
             "republished": self.republished, "stale_commands": self.stale_commands,
-            "bad_commands": self.bad_commands, "late_commands": self.late_commands,
+            "bad_commands": self.bad_commands, "nonfinite_commands": self.nonfinite_commands,
+            "clipped_commands": self.clipped_commands, "reason": reason,
+            "late_commands": self.late_commands,
             "missing_commands": self.missing_commands, "overruns": self.overruns,
             "safe_action": self.safe_active, "safe_action_ticks": self.safe_ticks,
             "answered_within_dt": self.answered_within_dt,
