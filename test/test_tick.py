@@ -50,10 +50,38 @@ def test_midstep_state_and_clip_count():
     tick.midstep_state(H, q, v, u, qm, vm)
     np.testing.assert_allclose(qm, q + H / 2 * v + H**2 / 8 * u, rtol=1e-15)
     np.testing.assert_allclose(vm, v + H / 2 * u, rtol=1e-15)
-    raw = np.array([-5.0, -1.0, 0.5, 2.0, np.nan])
+    raw = np.array([-5.0, -1.0, 0.5, 2.0, 1.5])
     lo, hi = np.full(5, -1.5), np.full(5, 1.5)
     out = np.zeros(5)
     k = tick.clip_count(raw, lo, hi, out)
-    assert k == 2  # -5 and 2 (NaN is not "outside": it stays NaN, as np.clip leaves it)
-    np.testing.assert_array_equal(out[:4], np.clip(raw[:4], lo[:4], hi[:4]))
-    assert np.isnan(out[4])
+    assert k == 2  # -5 and 2; the bound itself is not clipped
+    np.testing.assert_array_equal(out, np.clip(raw, lo, hi))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_clip_count_refuses_non_finite_torque(bad):
+    """NaN compares false with both bounds: the clip must not let it (or ±inf) through."""
+    raw = np.array([0.5, bad, 3.0])
+    out = np.full(3, 7.0)
+    assert tick.clip_count(raw, np.full(3, -1.0), np.full(3, 1.0), out) == -1
+    np.testing.assert_array_equal(out, 0.0)
+
+
+def test_state_check_classifies_like_numpy():
+    rng = np.random.default_rng(3)
+    n = 6
+    lo, hi, vmax = np.full(n, -1.0), np.full(n, 2.0), np.full(n, 5.0)
+    for _ in range(500):
+        q = rng.uniform(-1.5, 2.5, n)
+        v = rng.uniform(-6, 6, n)
+        if rng.random() < 0.2:
+            (q if rng.random() < 0.5 else v)[rng.integers(n)] = rng.choice([np.nan, np.inf, -np.inf])
+        if not (np.isfinite(q).all() and np.isfinite(v).all()):
+            ref = tick.STATE_NOT_FINITE
+        elif ((q < lo) | (q > hi)).any():
+            ref = tick.STATE_POSITION_OUT_OF_RANGE
+        elif (np.abs(v) > vmax).any():
+            ref = tick.STATE_VELOCITY_OUT_OF_RANGE
+        else:
+            ref = tick.STATE_OK
+        assert tick.state_check(q, v, lo, hi, vmax) == ref

@@ -643,6 +643,8 @@ class TorqueMap:
         self._vm = np.zeros(n)
         self.saturated_last: int = 0
         self.saturation_count: int = 0
+        self.nonfinite_last: bool = False  # the last raw torque had a NaN/inf (τ set to 0)
+        self.nonfinite_count: int = 0
         # compiled kernels, imported here so that users of ArmModel alone (the simulator)
         # do not load numba
         from aac_ros.core.tick import clip_count, midstep_state
@@ -657,11 +659,26 @@ class TorqueMap:
             q, v = self._qm, self._vm
         raw = pin.rnea(self._model, self._data, q, v, u)
         k = self._clip_count(raw, self._lo, self._hi, self._tau)
+        self.nonfinite_last = k < 0  # τ = 0 then: the caller must not send it
+        if k < 0:
+            self.nonfinite_count += 1
+            k = 0
         self.saturated_last = k
         self.saturation_count += k
         return self._tau
 
+    def set_effort_limit(self, effort_limit) -> None:
+        """Replace the saturation limits (N·m, > 0) in place (e.g. a new ``effort_scale``)."""
+        lim = _vec(effort_limit, self.arm.n, "effort_limit")
+        if np.any(~(lim > 0)):
+            raise ValueError("TorqueMap: effort_limit must be > 0 (inf for no limit)")
+        self.effort_limit[:] = lim
+        self._lo[:] = -lim
+        self._hi[:] = lim
+
     def reset_counts(self) -> None:
-        """Zero ``saturated_last`` and ``saturation_count``."""
+        """Zero ``saturated_last``, ``saturation_count`` and the non-finite counts."""
         self.saturated_last = 0
         self.saturation_count = 0
+        self.nonfinite_last = False
+        self.nonfinite_count = 0

@@ -243,7 +243,9 @@ class PolicyTracker:
     * holding (no plan, before a plan's start, after its end): ``u_j = −K·[θ_j − ξ_j, θ̄_j, θ̇_j]``
       with the steady-state gains ``K`` of :func:`~aac_ros.core.riccati.hold_gains`; the hold
       integral restarts at 0 whenever the held target changes and is clamped to
-      ``±hold_integral_limit`` (anti-windup).
+      ``±hold_integral_limit`` (anti-windup). ξ is the posture of the first state after a new
+      plan arrived (until that plan starts), the plan's final target after it ended, and the
+      first posture seen with no plan ever or after :meth:`drop_plan`.
 
     Everything is preallocated: :meth:`acceleration` allocates no arrays.
 
@@ -274,14 +276,30 @@ class PolicyTracker:
         self._integral = self._x[self.n:2 * self.n]      # θ̄ view inside x
         self._hold_integral = np.zeros(self.n)
         self._u = np.zeros(self.n)
+        self._hold_next_posture = False
         self.step = -1
 
     def set_policy(self, policy: Policy) -> None:
-        """Make ``policy`` the active plan; its integral state starts at 0 (pre-empts any plan)."""
+        """Make ``policy`` the active plan; its integral state starts at 0 (pre-empts any plan).
+
+        Until the plan's start the tracker holds the posture of the next state it is given
+        (the posture the new plan was made from), not the previous plan's target. A cancel
+        (:attr:`Policy.is_cancel`) is :meth:`drop_plan`.
+        """
         if policy.n != self.n:
             raise ValueError(f"policy has {policy.n} joints, controller has {self.n}")
+        if policy.is_cancel:
+            self.drop_plan()
+            return
         self.policy = policy
         self._integral[:] = 0.0
+        self._hold_next_posture = True
+
+    def drop_plan(self) -> None:
+        """Forget the active plan and hold the posture of the next state given (safe hold)."""
+        self.policy = None
+        self._has_hold_target = False
+        self._hold_next_posture = False
 
     def set_hold_target(self, target: np.ndarray) -> None:
         """Hold ``target`` (rad) from now on when no plan step is active."""
@@ -306,8 +324,9 @@ class PolicyTracker:
             if k >= pol.steps:               # plan finished: hold its final target
                 self.set_hold_target(pol.final_target)
                 self.policy = None
-            elif not self._has_hold_target:  # plan not started yet and nothing held: hold here
-                self.set_hold_target(q)
+            elif self._hold_next_posture or not self._has_hold_target:
+                self.set_hold_target(q)      # plan not started yet: hold where it was made from
+                self._hold_next_posture = False
         elif not self._has_hold_target:
             self.set_hold_target(q)
         return self._hold(q, v)

@@ -11,7 +11,9 @@ reference and against independent computations). Nothing here allocates.
 * :func:`hold_step` — ``u = −K0 (θ − ξ) − K1 θ̄_hold − K2 θ̇``, the same ZOH update of the hold
   integral, clamped to ``±limit``.
 * :func:`midstep_state` — ``(θ + h/2 θ̇ + h²/8 u, θ̇ + h/2 u)``.
-* :func:`clip_count` — ``τ = clip(raw, lo, hi)`` and the number of clipped joints.
+* :func:`clip_count` — ``τ = clip(raw, lo, hi)`` and the number of clipped joints (−1 and
+  ``τ = 0`` if any entry of ``raw`` is NaN or ±inf).
+* :func:`state_check` — is a joint state finite and inside its plausibility window.
 * :func:`decode_joint_state` — stamp, θ, θ̇ from a ``JointState``'s CDR bytes (the layout
   learnt by :class:`aac_ros.cdr.JointStateDecoder`).
 """
@@ -76,10 +78,18 @@ def midstep_state(h: float, q: np.ndarray, v: np.ndarray, u: np.ndarray, qm: np.
 
 @_njit
 def clip_count(raw: np.ndarray, lo: np.ndarray, hi: np.ndarray, out: np.ndarray) -> int:
-    """``out = clip(raw, lo, hi)``; returns how many entries were outside ``[lo, hi]``."""
+    """``out = clip(raw, lo, hi)``; returns how many entries were outside ``[lo, hi]``.
+
+    If any entry of ``raw`` is not finite, ``out`` is set to 0 everywhere and −1 is returned:
+    a NaN compares false with both bounds and would otherwise pass through the clip.
+    """
     k = 0
     for j in range(raw.shape[0]):
         r = raw[j]
+        if not np.isfinite(r):
+            for i in range(raw.shape[0]):
+                out[i] = 0.0
+            return -1
         if r > hi[j]:
             out[j] = hi[j]
             k += 1
@@ -89,6 +99,28 @@ def clip_count(raw: np.ndarray, lo: np.ndarray, hi: np.ndarray, out: np.ndarray)
         else:
             out[j] = r
     return k
+
+
+STATE_OK, STATE_NOT_FINITE, STATE_POSITION_OUT_OF_RANGE, STATE_VELOCITY_OUT_OF_RANGE = 0, 1, 2, 3
+
+
+@_njit
+def state_check(q: np.ndarray, v: np.ndarray, q_lo: np.ndarray, q_hi: np.ndarray,
+                v_max: np.ndarray) -> int:
+    """Classify a joint state: :data:`STATE_OK` if every θ_j, θ̇_j is finite with
+    ``q_lo_j ≤ θ_j ≤ q_hi_j`` and ``|θ̇_j| ≤ v_max_j``; else the first problem found
+    (:data:`STATE_NOT_FINITE` before any range problem)."""
+    n = q.shape[0]
+    for j in range(n):
+        if not (np.isfinite(q[j]) and np.isfinite(v[j])):
+            return STATE_NOT_FINITE
+    for j in range(n):
+        if q[j] < q_lo[j] or q[j] > q_hi[j]:
+            return STATE_POSITION_OUT_OF_RANGE
+    for j in range(n):
+        if abs(v[j]) > v_max[j]:
+            return STATE_VELOCITY_OUT_OF_RANGE
+    return STATE_OK
 
 
 #: :func:`decode_joint_state`'s answer for bytes that do not match the learnt layout
@@ -141,3 +173,4 @@ def warm_up() -> None:
     hold_step(1.0, 1.0, 1.0, 1e-3, 1.0, z, z, z, np.zeros(1), np.zeros(1))
     midstep_state(1e-3, z, z, z, np.zeros(1), np.zeros(1))
     clip_count(z, z - 1.0, z + 1.0, np.zeros(1))
+    state_check(z, z, z - 1.0, z + 1.0, z + 1.0)

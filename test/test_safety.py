@@ -1,0 +1,352 @@
+"""The controller's safety layer in process (aac_ros/core/safety.py): state gate, policy checks,
+and the command invariant under random and hostile inputs (hypothesis).
+
+The invariant: every command :meth:`SafeController.command` returns is finite and within the
+saturation limits; ``None`` (nothing sent) otherwise.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from aac_ros.core import safety
+from aac_ros.core.model import ArmModel, TorqueMap
+from aac_ros.core.policy import Policy, PolicyTracker
+from aac_ros.core.riccati import ReachWeights, hold_gains, reach_problem, solve
+from aac_ros.core.safety import PolicyRejected, SafeController, SafetyLimits, StateGate
+from aac_ros.core.simulate import Simulator
+
+DT = 1e-3
+MS = 1_000_000
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return ArmModel.default()
+
+
+@pytest.fixture(scope="module")
+def reach(arm):
+    """A valid 0.5 s reach policy (per-joint) towards 30 % of the range, starting at t = 0."""
+    target = arm.position_lower + 0.3 * (arm.position_upper - arm.position_lower)
+    problem = reach_problem(target[None, :], np.array([0.5]), dt=DT, window=0.3,
+                            weights=ReachWeights())
+    sol = solve(problem)
+    return Policy.from_solution(sol, problem.y[:, :, 0], target, 7, 0)
+
+
+def make(arm, effort_scale=1.0, **kw):
+    limits = SafetyLimits.for_model(arm, effort_scale, dt=DT, **kw)
+    K = hold_gains(DT, ReachWeights(p_angle=2e5, p_integral=1e6, p_velocity=500, q=1))
+    tracker = PolicyTracker(arm.n, K, dt=DT)
+    torque = TorqueMap(arm, limits.effort, midstep_dt=DT)
+    faults = []
+    ctl = SafeController(tracker, torque, limits, on_fault=lambda r, t: faults.append(r))
+    return ctl, faults
+
+
+def within_limits(tau, limits) -> bool:
+    return bool(np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= limits.effort))
+
+
+def rest(arm):
+    return np.clip(np.zeros(arm.n), arm.position_lower, arm.position_upper), np.zeros(arm.n)
+
+
+# ---- the state gate ----------------------------------------------------------------------------
+
+def test_gate_accepts_a_steady_timeline_and_answers_repeats(arm):
+    gate = StateGate(SafetyLimits.for_model(arm, dt=DT))
+    q, v = rest(arm)
+    assert gate.check(0, q, v) == StateGate.ACCEPT
+    assert gate.check(MS, q, v) == StateGate.ACCEPT
+    for _ in range(gate.limits.max_repeated_stamps):
+        assert gate.check(MS, q, v) == StateGate.REPEAT
+    assert gate.check(MS, q, v) == StateGate.REJECT and gate.reason == safety.STAMP_FROZEN
+    assert gate.check(2 * MS, q, v) == StateGate.ACCEPT  # advancing again: trusted
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_gate_rejects_non_finite_states(arm, bad):
+    gate = StateGate(SafetyLimits.for_model(arm, dt=DT))
+    q, v = rest(arm)
+    gate.check(0, q, v)
+    for arr in ("q", "v"):
+        qq, vv = q.copy(), v.copy()
+        (qq if arr == "q" else vv)[3] = bad
+        assert gate.check(MS, qq, vv) == StateGate.REJECT
+        assert gate.reason == safety.STATE_NOT_FINITE and "joint 3" in gate.detail
+    assert gate.last_ns == 0  # the timeline is untouched by the rejected samples
+
+
+def test_gate_rejects_out_of_range_states(arm):
+    limits = SafetyLimits.for_model(arm, dt=DT)
+    gate = StateGate(limits)
+    q, v = rest(arm)
+    gate.check(0, q, v)
+    far = q.copy()
+    far[1] = arm.position_upper[1] + limits.position_margin + 0.01
+    assert gate.check(MS, far, v) == StateGate.REJECT and gate.reason == safety.STATE_OUT_OF_RANGE
+    near = q.copy()
+    near[1] = arm.position_upper[1] + limits.position_margin - 0.01  # in a joint stop: fine
+    assert gate.check(MS, near, v) == StateGate.ACCEPT
+    fast = v.copy()
+    fast[5] = 1.01 * limits.velocity_factor * arm.velocity_limit[5]
+    assert gate.check(2 * MS, q, fast) == StateGate.REJECT
+    assert gate.reason == safety.STATE_OUT_OF_RANGE
+
+
+def test_gate_ignores_a_single_odd_stamp_and_confirms_a_restarted_clock(arm):
+    limits = SafetyLimits.for_model(arm, dt=DT)
+    gate = StateGate(limits)
+    q, v = rest(arm)
+    for k in range(5):
+        gate.check(5000 * MS + k * MS, q, v)
+    # one state an hour ahead, then the old timeline again: only that sample is refused
+    assert gate.check(5004 * MS + 3600 * 10**9, q, v) == StateGate.REJECT
+    assert gate.reason == safety.STAMP_LEAP
+    assert gate.check(5005 * MS, q, v) == StateGate.ACCEPT
+    # one state from the past
+    assert gate.check(1000 * MS, q, v) == StateGate.REJECT and gate.reason == safety.STAMP_BACKWARDS
+    assert gate.check(5006 * MS, q, v) == StateGate.ACCEPT
+    # a clock that restarts at 0 and continues: the new timeline after the confirmation
+    verdicts = [gate.check(k * MS, q, v) for k in range(limits.stamp_confirm_ticks)]
+    assert verdicts[:-1] == [StateGate.REJECT] * (limits.stamp_confirm_ticks - 1)
+    assert verdicts[-1] == StateGate.NEW_TIMELINE and gate.reason == safety.CLOCK_RESTARTED
+    assert gate.check(limits.stamp_confirm_ticks * MS, q, v) == StateGate.ACCEPT
+
+
+# ---- policy checks -----------------------------------------------------------------------------
+
+def test_valid_policy_passes(arm, reach):
+    ctl, _ = make(arm)
+    assert ctl.offer_policy(ctl.parse_policy(reach.to_array())) is None
+
+
+def _mutated(reach, **changes):
+    p = Policy(reach.plan_id, reach.start_sec, reach.start_nanosec, reach.dt, reach.w1.copy(),
+               reach.w2.copy(), reach.xi.copy(), reach.gate.copy(), reach.final_target.copy())
+    for k, fn in changes.items():
+        setattr(p, k, fn(getattr(p, k)))
+    return p
+
+
+@pytest.mark.parametrize("case, change, reason", [
+    ("target above the limit", dict(xi=lambda a: a + 10.0), "target_out_of_limits"),
+    ("final target below", dict(final_target=lambda a: a - 10.0), "target_out_of_limits"),
+    ("huge gain", dict(w2=lambda a: a * 1e300), "bounds"),
+    ("huge feed-forward", dict(w1=lambda a: a + 1e300), "bounds"),
+    ("another dt", dict(dt=lambda d: 2e-3), "dt"),
+    ("denormal dt", dict(dt=lambda d: 5e-324), "dt"),
+    ("bad gate", dict(gate=lambda g: g + 2.0), "bounds"),
+])
+def test_hostile_policies_are_rejected(arm, reach, case, change, reason):
+    ctl, _ = make(arm)
+    bad = _mutated(reach, **change)
+    with pytest.raises(PolicyRejected) as err:
+        ctl.parse_policy(bad.to_array("full"))
+    assert err.value.reason == reason, case
+
+
+def test_header_fields_out_of_bounds_are_rejected(arm, reach):
+    ctl, _ = make(arm, max_policy_horizon=1.0)
+    data = reach.to_array()
+    for index, value in ((5, 6.0), (6, 1e9), (0, 9.0), (4, float("nan"))):
+        d = data.copy()
+        d[index] = value
+        with pytest.raises(PolicyRejected):
+            ctl.parse_policy(d)
+    long = Policy.from_solution(solve(reach_problem(reach.final_target[None, :], np.array([1.0]),
+                                                    dt=DT, window=0.3, weights=ReachWeights())),
+                                np.tile(reach.final_target, (1300, 1)), reach.final_target, 1, 0)
+    with pytest.raises(PolicyRejected) as err:
+        ctl.parse_policy(long.to_array())
+    assert err.value.reason == "horizon"
+
+
+def test_policy_start_far_ahead_or_over_is_rejected_and_the_plan_stays(arm, reach):
+    ctl, _ = make(arm)
+    q, v = rest(arm)
+    ctl.offer_policy(reach)
+    assert ctl.command(0, q, v) is not None and ctl.tracker.mode == "tracking"
+    late = _mutated(reach, plan_id=lambda i: 8, start_sec=lambda s: 10**9)  # 1e300 s in spirit
+    assert ctl.offer_policy(late) is None  # structure fine; time is checked at the next tick
+    tau = ctl.command(MS, q, v)
+    assert ctl.policy_error and "start_time" in ctl.policy_error
+    assert tau is not None and ctl.tracker.policy is reach  # the active plan is kept
+    end = reach.steps
+    for k in range(2, end + 5):
+        ctl.command(k * MS, q, v)
+    ctl.offer_policy(_mutated(reach, plan_id=lambda i: 10))  # started at 0: over by now
+    ctl.command((end + 5) * MS, q, v)
+    assert ctl.policy_error and "ended" in ctl.policy_error
+    assert ctl.tracker.mode == "holding"
+
+
+def test_redelivered_plan_is_not_rerun_and_cancel_drops_the_plan(arm, reach):
+    ctl, _ = make(arm)
+    q, v = rest(arm)
+    ctl.offer_policy(reach)
+    ctl.command(0, q, v)
+    assert ctl.tracker.mode == "tracking"
+    ctl.tracker.drop_plan()
+    ctl.offer_policy(reach)  # the same plan again (a transient-local re-delivery)
+    ctl.command(MS, q, v)
+    assert ctl.tracker.mode == "holding"
+    ctl.offer_policy(_mutated(reach, plan_id=lambda i: 11))
+    ctl.command(2 * MS, q, v)
+    assert ctl.tracker.mode == "tracking"
+    ctl.offer_policy(Policy.cancel(12, arm.n, 0))
+    ctl.command(3 * MS, q, v)
+    assert ctl.tracker.mode == "holding" and ctl.tracker.policy is None
+    np.testing.assert_array_equal(ctl.tracker.hold_target, q)
+
+
+# ---- the controller in closed loop --------------------------------------------------------------
+
+def _run(ctl, sim, t0_ns, ticks, feed=None):
+    """Closed loop; ``feed(k, t, q, v)`` may replace what the controller sees. Returns taus."""
+    out = []
+    t = t0_ns
+    for k in range(ticks):
+        seen = (t, sim.q.copy(), sim.v.copy()) if feed is None else feed(k, t, sim.q.copy(),
+                                                                             sim.v.copy())
+        tau = ctl.command(*seen)
+        if tau is not None:
+            assert within_limits(tau, ctl.limits), tau
+            out.append(tau.copy())
+            sim.step(tau.copy())
+        t += MS
+    return out
+
+
+def test_nan_state_mid_move_drops_the_plan_and_holds_the_next_trusted_posture(arm, reach):
+    ctl, faults = make(arm)
+    sim = Simulator(arm, dt=DT, q0=rest(arm)[0])
+    ctl.offer_policy(reach)
+    _run(ctl, sim, 0, 200)
+    assert ctl.tracker.mode == "tracking"
+
+    def feed(k, t, q, v):
+        if k == 0:
+            q[2] = np.nan
+        return t, q, v
+    _run(ctl, sim, 200 * MS, 1, feed)
+    assert ctl.fault == safety.STATE_NOT_FINITE and faults == [safety.STATE_NOT_FINITE]
+    q_resume = sim.q.copy()
+    _run(ctl, sim, 201 * MS, 1500)
+    assert ctl.fault == "" and ctl.tracker.mode == "holding" and ctl.faults == 1
+    np.testing.assert_array_equal(ctl.tracker.hold_target, q_resume)
+    assert np.abs(sim.q - q_resume).max() < 0.05  # held near the posture (the arm was moving)
+    assert np.all(np.isfinite(ctl.tracker._hold_integral))
+
+
+def test_state_an_hour_ahead_does_not_jump_to_the_end_of_the_plan(arm, reach):
+    ctl, _ = make(arm)
+    sim = Simulator(arm, dt=DT, q0=rest(arm)[0])
+    ctl.offer_policy(reach)
+    taus = _run(ctl, sim, 0, 100)
+    assert ctl.tracker.step == 99
+    assert ctl.command(100 * MS + 3600 * 10**9, sim.q, sim.v) is None  # refused, not step T-1
+    assert ctl.tracker.step == 99 and len(taus) == 100
+
+
+def test_frozen_stamps_stop_the_commands(arm, reach):
+    ctl, _ = make(arm)
+    sim = Simulator(arm, dt=DT, q0=rest(arm)[0])
+    ctl.offer_policy(reach)
+    _run(ctl, sim, 0, 100)
+    answered = [ctl.command(99 * MS, sim.q, sim.v) is not None for _ in range(50)]
+    assert answered == [True] * ctl.limits.max_repeated_stamps + [False] * (
+        50 - ctl.limits.max_repeated_stamps)
+    assert ctl.fault == safety.STAMP_FROZEN and ctl.tracker.policy is None
+
+
+def test_clock_restart_drops_the_plan_and_holds(arm, reach):
+    ctl, faults = make(arm)
+    sim = Simulator(arm, dt=DT, q0=rest(arm)[0])
+    ctl.offer_policy(reach)
+    _run(ctl, sim, 0, 300)
+    out = _run(ctl, sim, 0, 50)  # the clock starts again at 0
+    assert faults[0] == safety.STAMP_BACKWARDS and safety.CLOCK_RESTARTED in faults
+    assert len(out) == 50 - (ctl.limits.stamp_confirm_ticks - 1)
+    assert ctl.tracker.policy is None and ctl.tracker.mode == "holding"
+
+
+def test_torque_beyond_limits_is_saturated_never_above(arm, reach):
+    ctl, _ = make(arm, effort_scale=0.03)
+    sim = Simulator(arm, dt=DT, q0=rest(arm)[0])
+    ctl.offer_policy(reach)
+    taus = np.array(_run(ctl, sim, 0, 400))
+    assert np.all(np.abs(taus) <= ctl.limits.effort)
+    assert np.any(np.isclose(np.abs(taus), ctl.limits.effort))  # some at the limit
+
+
+def test_exception_inside_the_law_is_a_fault_not_a_crash(arm, reach):
+    ctl, faults = make(arm)
+    q, v = rest(arm)
+    ctl.offer_policy(_mutated(reach))
+    ctl.command(0, q, v)
+    ctl.tracker.policy.w2 = None  # corrupt the active plan (a copy)
+    assert ctl.command(MS, q, v) is None
+    assert faults == [safety.INTERNAL_ERROR] and ctl.tracker.policy is None
+    tau = ctl.command(2 * MS, q, v)
+    assert tau is not None and within_limits(tau, ctl.limits)
+
+
+# ---- hypothesis: random states, stamps and policies ---------------------------------------------
+
+floats = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64),
+                   st.floats(-10, 10), st.just(0.0))
+
+
+@st.composite
+def hostile_policy(draw, arm, reach):
+    """Valid plans, mangled plans, and plans with random numbers in every field."""
+    kind = draw(st.sampled_from(["valid", "scaled", "random_header", "random_body"]))
+    data = reach.to_array(draw(st.sampled_from(["full", "per_joint"]))).copy()
+    data[1] = draw(st.integers(0, 10**6))
+    if kind == "scaled":
+        data[16:] *= draw(st.sampled_from([1e3, 1e6, 1e300, -1.0, 0.0]))
+    elif kind == "random_header":
+        i = draw(st.integers(0, 15))
+        data[i] = draw(floats)
+    elif kind == "random_body":
+        for _ in range(draw(st.integers(1, 5))):
+            data[draw(st.integers(16, data.size - 1))] = draw(floats)
+    if draw(st.booleans()):
+        data[2] = draw(st.integers(-5, 5))  # start (s) near the stamps used
+    return data
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_invariant_holds_for_random_states_stamps_and_policies(arm, reach, data):
+    ctl, _ = make(arm, effort_scale=data.draw(st.sampled_from([1.0, 0.5, 0.01])))
+    t = data.draw(st.integers(0, 10**10))
+    q0, v0 = rest(arm)
+    first = ctl.command(t, q0, v0)  # a trusted state with no plan: always answered (holding)
+    assert first is not None and within_limits(first, ctl.limits)
+    for _ in range(data.draw(st.integers(5, 60))):
+        action = data.draw(st.sampled_from(["tick", "tick", "tick", "policy", "odd"]))
+        if action == "policy":
+            try:
+                policy = ctl.parse_policy(data.draw(hostile_policy(arm, reach)))
+            except PolicyRejected as exc:
+                policy = exc
+            ctl.offer_policy(policy)
+            continue
+        q, v = q0.copy(), v0.copy()
+        if action == "odd":
+            q = np.array([data.draw(floats) for _ in range(arm.n)])
+            v = np.array([data.draw(floats) for _ in range(arm.n)])
+            t += data.draw(st.sampled_from([0, -MS, -10**12, 10**12, 2**62 - t, MS]))
+        else:
+            q = q0 + np.array(data.draw(st.lists(st.floats(-0.5, 0.5), min_size=arm.n,
+                                                 max_size=arm.n)))
+            t += MS
+        tau = ctl.command(t, q, v)
+        if tau is not None:
+            assert within_limits(tau, ctl.limits), (tau, ctl.limits.effort)
