@@ -6,6 +6,9 @@ Everything here is rclpy glue; the math lives in :mod:`aac_ros.core`.
 * :class:`Diagnostics` — one ``diagnostic_msgs/DiagnosticArray`` publisher per node.
 * :func:`declare` — declare a parameter with a description, check its type and value, and turn
   a bad value (e.g. from a ``--params-file``) into a :class:`~aac_ros.errors.UserError`.
+  Parameters are read-only unless declared with ``on_change`` (then a run-time set is checked
+  the same way and applied); ``use_sim_time`` cannot change on a running node
+  (:class:`ParameterGuard`).
 * :func:`run_node` — the ``main`` of every node: init, spin (see :func:`make_executor`),
   clean shutdown on Ctrl-C / SIGTERM, one-line errors and an exit code instead of tracebacks.
 """
@@ -26,7 +29,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 
 from aac_ros.errors import UserError
 
@@ -231,6 +234,9 @@ def status_values(status: DiagnosticStatus) -> dict[str, str]:
 _TYPE_NAMES = {bool: "a bool", int: "an integer", float: "a number", str: "a string",
                list: "a list"}
 
+#: The reason a running node gives when asked to change ``use_sim_time``.
+USE_SIM_TIME_REASON = "use_sim_time cannot change on a running node: restart it"
+
 
 def _type_ok(value: Any, kind: type, item: type | None) -> tuple[bool, Any]:
     if kind is float:
@@ -257,11 +263,144 @@ def _type_ok(value: Any, kind: type, item: type | None) -> tuple[bool, Any]:
     return True, value
 
 
+def _check_value(value: Any, kind: type, item: type | None,
+                 check: Callable[[Any], str | None] | None) -> tuple[Any, str | None]:
+    """``(coerced value, None)``, or ``(value, problem)`` — the same rules at start-up and at
+    run time: the type (see :func:`declare`), finite floats, then ``check``."""
+    ok, coerced = _type_ok(value, kind, item)
+    if not ok:
+        what = _TYPE_NAMES.get(kind, kind.__name__)
+        if kind is list and item is not None:
+            what = f"a list of {_TYPE_NAMES.get(item, item.__name__)[2:].lstrip('n ')}s"
+        return value, f"must be {what}"
+    if kind is float and not math.isfinite(coerced):
+        return value, "must be finite"
+    problem = check(coerced) if check is not None else None
+    return (value, problem) if problem else (coerced, None)
+
+
+class _RuntimeParameter:
+    """What :class:`ParameterGuard` needs to validate and apply one runtime parameter."""
+
+    __slots__ = ("kind", "item", "check", "on_change", "value")
+
+    def __init__(self, kind: type, item: type | None, check: Callable[[Any], str | None] | None,
+                 on_change: Callable[[Any], None], value: Any) -> None:
+        self.kind, self.item, self.check, self.on_change = kind, item, check, on_change
+        self.value = value  # the validated value in use (for a rollback)
+
+
+class ParameterGuard:
+    """The one set-parameters callback of a node (installed by :func:`guard_parameters`).
+
+    On ``set_parameters`` (``ros2 param set``, the ``~/set_parameters`` services) of a declared
+    parameter, in this order:
+
+    * ``use_sim_time`` (declared by rclpy itself) is refused with :data:`USE_SIM_TIME_REASON`:
+      switching clocks under a running node makes stamps and plan times jump;
+    * a parameter :func:`declare`\\ d with ``on_change`` is checked with the type and ``check``
+      of its declaration, then ``on_change(value)`` applies it (a ``ValueError`` it raises
+      refuses the change, its text is the reason); only then does rclpy store the value, so
+      ``get`` shows the value in use;
+    * any other parameter is refused: it is read at start-up only. (Those declared by
+      :func:`declare` without ``on_change`` are also ``read_only`` in their descriptor, so
+      rclpy refuses them before this callback with "Trying to set a read-only parameter";
+      this catches parameters declared by other means.)
+
+    Several parameters set atomically are all checked first, then applied in order; if one
+    ``on_change`` refuses, those already applied are restored. Parameters being *declared*
+    (not yet known to the node) pass: :func:`declare` checks them itself.
+    """
+
+    def __init__(self, node: Node) -> None:
+        self._node = node
+        self.runtime: dict[str, _RuntimeParameter] = {}
+
+    def __call__(self, parameters: Sequence[Parameter]) -> SetParametersResult:
+        node = self._node
+        changes: list[tuple[str, _RuntimeParameter, Any]] = []
+        for param in parameters:
+            name = param.name
+            if not node.has_parameter(name):  # being declared
+                continue
+            if name == "use_sim_time":
+                return _refused(USE_SIM_TIME_REASON)
+            spec = self.runtime.get(name)
+            if spec is None:
+                return _refused(f"parameter {name!r} cannot change at run time (it is read at "
+                                "start-up): restart the node with the new value")
+            value, problem = _check_value(param.value, spec.kind, spec.item, spec.check)
+            if problem:
+                return _refused(f"parameter {name!r} {problem}, got {param.value!r}")
+            changes.append((name, spec, value))
+        applied: list[_RuntimeParameter] = []
+        for name, spec, value in changes:
+            try:
+                spec.on_change(value)
+            except ValueError as exc:  # (UserError is one)
+                for done in reversed(applied):
+                    done.on_change(done.value)
+                return _refused(f"parameter {name!r}: {exc}")
+            applied.append(spec)
+        for name, spec, value in changes:
+            spec.value = value
+            node.get_logger().info(f"parameter {name!r} changed to {value!r}")
+        return SetParametersResult(successful=True)
+
+
+def _refused(reason: str) -> SetParametersResult:
+    return SetParametersResult(successful=False, reason=reason)
+
+
+def guard_parameters(node: Node) -> ParameterGuard:
+    """The node's :class:`ParameterGuard`, installed on first use (one callback per node).
+
+    :func:`declare` calls it, and so does :func:`run_nodes` for every node it runs, so a node
+    whose parameters are declared by other means still refuses run-time changes of them and
+    of ``use_sim_time``.
+    """
+    guard = getattr(node, "_aac_parameter_guard", None)
+    if guard is None:
+        guard = ParameterGuard(node)
+        node._aac_parameter_guard = guard  # noqa: SLF001 - our attribute on the rclpy node
+        node.add_on_set_parameters_callback(guard)
+    return guard
+
+
+def set_attribute(obj: Any, attribute: str) -> Callable[[Any], None]:
+    """An ``on_change`` for :func:`declare` that stores the new value in ``obj.attribute``.
+
+    Example: ``self.max_horizon = declare(self, "max_horizon", 10.0, "...", check=positive,
+    on_change=set_attribute(self, "max_horizon"))``.
+    """
+    return lambda value: setattr(obj, attribute, value)
+
+
 def declare(node: Node, name: str, default: Any, description: str, *,
             kind: type | None = None, item: type | None = None,
             check: Callable[[Any], str | None] | None = None,
-            read_only: bool = False) -> Any:
-    """Declare a parameter with a description, then check its type and value.
+            read_only: bool | None = None,
+            on_change: Callable[[Any], None] | None = None) -> Any:
+    """Declare a parameter with a description, check its type and value; read-only unless
+    ``on_change`` is given.
+
+    Every parameter is *read-only* by default (``ParameterDescriptor.read_only``: rclpy refuses
+    ``ros2 param set`` with "Trying to set a read-only parameter"), so that ``get`` never
+    shows a value the node does not use. A parameter that may change on a running node is
+    declared with ``on_change``: a set is then checked exactly as at start-up (``kind``,
+    ``item``, finite, ``check``) and refused with a reason naming the parameter and the
+    problem, or passed to ``on_change(value)``, which must make it take effect (for the next
+    goal, tick, ...). Example::
+
+        self.max_horizon = declare(self, "max_horizon", 10.0, "longest plan, s",
+                                   check=positive, on_change=set_attribute(self, "max_horizon"))
+        declare(self, "q", 1.0, "weight", check=positive,
+                on_change=lambda v: self._set_weight("q", v))  # may raise ValueError
+
+    ``on_change`` runs in the executor thread, between the node's other callbacks; a
+    ``ValueError`` it raises refuses the change (its text is the reason), e.g. when the value
+    is fine alone but not with the others. The helper installs one set-parameters callback
+    per node (:class:`ParameterGuard`), which also refuses changes of ``use_sim_time``.
 
     Parameters
     ----------
@@ -274,23 +413,39 @@ def declare(node: Node, name: str, default: Any, description: str, *,
         Expected Python type (``float`` accepts integers, e.g. ``p_angle: 200000``) and, for
         lists, the element type. Inferred from ``default`` when omitted.
     check
-        Returns an error text (\"must be > 0\") or ``None`` when the value is fine.
+        Returns an error text (\"must be > 0\") or ``None`` when the value is fine; applied at
+        start-up and to every run-time change.
+    read_only
+        Kept for compatibility: ``True`` is the default anyway; ``False`` needs ``on_change``.
+    on_change
+        Makes the parameter runtime-changeable: called with the validated value (floats
+        coerced) on each accepted ``set_parameters``.
 
     Returns
     -------
-    The validated value (floats coerced).
+    Any
+        The validated value (floats coerced).
 
     Raises
     ------
     UserError
         One line naming the node, the parameter, the bad value and what was expected.
+    ValueError
+        ``read_only=False`` without ``on_change`` or ``read_only=True`` with it (a
+        programming error).
     """
+    if read_only is not None and read_only != (on_change is None):
+        raise ValueError(f"declare({name!r}): a parameter is runtime-changeable exactly when "
+                         "on_change is given (read_only is implied)")
+    guard = guard_parameters(node)
     if kind is None:
         kind = type(default) if not isinstance(default, tuple) else list
     if kind is list and item is None and default:
         item = type(default[0])
-    descriptor = ParameterDescriptor(description=description, read_only=read_only,
-                                     dynamic_typing=True)
+    descriptor = ParameterDescriptor(
+        description=description, read_only=on_change is None, dynamic_typing=True,
+        additional_constraints="can change at run time" if on_change else
+        "read-only: set at start-up")
     if kind is list and not default:
         ptype = {float: Parameter.Type.DOUBLE_ARRAY, str: Parameter.Type.STRING_ARRAY,
                  int: Parameter.Type.INTEGER_ARRAY}[item or str]
@@ -306,18 +461,11 @@ def declare(node: Node, name: str, default: Any, description: str, *,
                                            else default, descriptor).value
         except ParameterException as exc:
             raise UserError(f"{node.get_name()}: parameter {name!r}: {exc}") from None
-    ok, coerced = _type_ok(value, kind, item)
-    if not ok:
-        what = _TYPE_NAMES.get(kind, kind.__name__)
-        if kind is list and item is not None:
-            what = f"a list of {_TYPE_NAMES.get(item, item.__name__)[2:].lstrip('n ')}s"
-        raise UserError(f"{node.get_name()}: parameter {name!r} must be {what}, got {value!r}")
-    if kind is float and not math.isfinite(coerced):
-        raise UserError(f"{node.get_name()}: parameter {name!r} must be finite, got {value!r}")
-    if check is not None:
-        problem = check(coerced)
-        if problem:
-            raise UserError(f"{node.get_name()}: parameter {name!r} {problem}, got {value!r}")
+    coerced, problem = _check_value(value, kind, item, check)
+    if problem:
+        raise UserError(f"{node.get_name()}: parameter {name!r} {problem}, got {value!r}")
+    if on_change is not None:
+        guard.runtime[name] = _RuntimeParameter(kind, item, check, on_change, coerced)
     return coerced
 
 
@@ -575,6 +723,7 @@ def run_nodes(node_classes: Sequence[Callable[[], Node]], args: Sequence[str] | 
     try:
         for node_cls in node_classes:
             nodes.append(node_cls())
+            guard_parameters(nodes[-1])  # also for nodes that declare nothing via declare()
         freeze_startup_objects()
         executor = make_executor(all(getattr(n, "PREFER_EVENTS_EXECUTOR", False)
                                      for n in nodes))

@@ -32,6 +32,15 @@ from the current posture (:func:`aac_ros.core.goal.hand_goal_posture`) gives the
 then the goal is validated and planned as a one-point joint goal. Acknowledged like the others
 with ``goal_id`` = ``point-<k>`` (k = 1, 2, … per planner) and the target in ``hand_target``;
 extra rejection codes ``unknown_frame`` and ``unreachable``.
+
+Parameters that can change at run time (``ros2 param set``; checked as at start-up, a bad
+value is refused with a reason; they apply from the next goal on): ``p_angle``,
+``p_integral``, ``p_velocity``, ``q`` (validated together as
+:meth:`~aac_ros.core.riccati.ReachWeights.validate`), ``task_window``, ``noise_c``,
+``discount``, ``max_horizon``, ``start_tolerance``, ``plan_decimation``,
+``point_goal_duration``, ``delivery_timeout``. All others (``urdf_path``, ``dt``, the topics,
+``diagnostics_rate``, and rclpy's ``use_sim_time``) are read-only: restart the node to change
+them (:func:`aac_ros.nodes.common.declare`).
 """
 from __future__ import annotations
 
@@ -51,8 +60,8 @@ from aac_ros.core.goal import GoalRejected, hand_goal_posture, validate_goal
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import (ERROR, GOAL_QOS, LATCHED_QOS, OK, STATE_QOS, Diagnostics,
                                   JointStateView, LatestMessage, OnDemandSimTime, declare,
-                                  load_model, non_negative, positive, run_node, set_stamp_ns,
-                                  stamp_to_ns, steady_clock, topic_name)
+                                  load_model, non_negative, positive, run_node, set_attribute,
+                                  set_stamp_ns, stamp_to_ns, steady_clock, topic_name)
 
 ACK_NAME = "aac_ros/planner/goal"
 
@@ -67,32 +76,40 @@ class Planner(Node):
         super().__init__(self.NODE_NAME)
         urdf = declare(self, "urdf_path", "", "URDF of the arm ('' = config/human_arm.urdf)")
         self.dt = declare(self, "dt", 1e-3, "plan step, s (= the control tick)", check=positive)
+        # runtime-changeable (on_change): they apply from the next goal on
         self.window = declare(self, "task_window", 0.3, "task window after each target time, s",
-                              check=non_negative)
+                              check=non_negative, on_change=set_attribute(self, "window"))
         p_angle = declare(self, "p_angle", 2.0e5, "task weight on angles in the window",
-                          check=non_negative)
+                          check=non_negative, on_change=lambda v: self._set_weight("p_angle", v))
         p_integral = declare(self, "p_integral", 500.0, "task weight on the integral state",
-                             check=non_negative)
+                             check=non_negative,
+                             on_change=lambda v: self._set_weight("p_integral", v))
         p_velocity = declare(self, "p_velocity", 500.0, "task weight on velocities",
-                             check=non_negative)
-        q = declare(self, "q", 1.0, "weight on accelerations (> 0)", check=positive)
+                             check=non_negative,
+                             on_change=lambda v: self._set_weight("p_velocity", v))
+        q = declare(self, "q", 1.0, "weight on accelerations (> 0)", check=positive,
+                    on_change=lambda v: self._set_weight("q", v))
         self.noise_c = declare(self, "noise_c", 0.0, "additive acceleration noise c assumed by "
                                "the planner (value only; gains are certainty-equivalent)",
-                               check=non_negative)
+                               check=non_negative, on_change=set_attribute(self, "noise_c"))
         discount = declare(self, "discount", 0.0, "discount time constant lambda, s "
-                           "(0 = no discount)", check=non_negative)
+                           "(0 = no discount)", check=non_negative, on_change=self._set_discount)
         self.max_horizon = declare(self, "max_horizon", 10.0, "longest accepted plan "
-                                   "(last time + task window), s", check=positive)
+                                   "(last time + task window), s", check=positive,
+                                   on_change=set_attribute(self, "max_horizon"))
         self.start_tolerance = declare(self, "start_tolerance", 0.1, "accepted start in the "
-                                       "past, s", check=non_negative)
+                                       "past, s", check=non_negative,
+                                       on_change=set_attribute(self, "start_tolerance"))
         self.decimation = declare(self, "plan_decimation", 10, "publish every k-th step of the "
-                                  "expected trajectory on the plan topic", check=positive)
+                                  "expected trajectory on the plan topic", check=positive,
+                                  on_change=set_attribute(self, "decimation"))
         goal_topic = declare(self, "goal_topic", "/aac/goal", "subscribed goals",
                              check=topic_name)
         point_topic = declare(self, "goal_point_topic", "/aac/goal_point", "subscribed hand "
                               "goals (PointStamped, the model's root frame)", check=topic_name)
         self.point_duration = declare(self, "point_goal_duration", 1.0, "a hand goal is "
-                                      "reached this long after its start, s", check=positive)
+                                      "reached this long after its start, s", check=positive,
+                                      on_change=set_attribute(self, "point_duration"))
         state_topic = declare(self, "joint_states_topic", "/joint_states", "subscribed state",
                               check=topic_name)
         policy_topic = declare(self, "policy_topic", "/aac/policy", "published policy",
@@ -103,7 +120,8 @@ class Planner(Node):
         self.delivery_timeout = declare(
             self, "delivery_timeout", 1.0, "before a new policy/plan replaces the latched one, "
             "wait up to this long (s, wall) until every reader has acknowledged the previous "
-            "one; 0 = do not wait", check=non_negative)
+            "one; 0 = do not wait", check=non_negative,
+            on_change=set_attribute(self, "delivery_timeout"))
 
         from aac_ros.core.riccati import ReachWeights, warm_up
 
@@ -113,7 +131,7 @@ class Planner(Node):
             self.weights.validate()
         except ValueError as exc:
             raise UserError(f"{self.NODE_NAME}: {exc}") from None
-        self.discount = discount if discount > 0 else None
+        self._set_discount(discount)
         self.model = load_model(urdf)
         n = self.n = self.model.n
         self._state = JointStateView(self.model.joint_names)
@@ -140,6 +158,25 @@ class Planner(Node):
         self.create_timer(1.0 / diag_rate, self._publish_diagnostics, clock=steady_clock())
         self.get_logger().info(f"ready: {n} joints, task window {self.window:g} s, p_angle "
                                f"{p_angle:g}, q {q:g}, max horizon {self.max_horizon:g} s")
+
+    # ---- run-time parameter changes (declare(..., on_change=...)) ----------------------------
+    def _set_weight(self, name: str, value: float) -> None:
+        """Use task weight ``name`` (p_angle, p_integral, p_velocity or q) from the next goal.
+
+        Raises
+        ------
+        ValueError
+            The weights together are not valid (:meth:`ReachWeights.validate`): refused.
+        """
+        import dataclasses
+
+        weights = dataclasses.replace(self.weights, **{name: value})
+        weights.validate()
+        self.weights = weights
+
+    def _set_discount(self, value: float) -> None:
+        """Use the discount time constant ``value`` (s; 0 = none) from the next goal."""
+        self.discount = value if value > 0 else None
 
     # ---- callbacks --------------------------------------------------------------------------
     def _read_state(self) -> bool:

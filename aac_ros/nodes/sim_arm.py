@@ -46,6 +46,12 @@ Bad commands are never integrated:
 * A command of the wrong length is counted (``bad_commands``; level ERROR) and ignored.
 * If the integration diverges nevertheless (``FloatingPointError``) the sim stops stepping
   and reports ERROR ``stopped: ...`` (``reason: diverged``).
+
+Parameters that can change at run time (``ros2 param set``; checked as at start-up, a bad
+value is refused with a reason; they apply from the next tick): ``lockstep_max_rate``,
+``command_timeout`` and ``safe_damping``. All others (``mode``, ``dt``, ``urdf_path``,
+``integrator``, ``substeps``, ``noise_c``, ``friction``, ``seed``, the topics, ...) are
+read-only: restart the node to change them (:func:`aac_ros.nodes.common.declare`).
 """
 from __future__ import annotations
 
@@ -64,8 +70,8 @@ from aac_ros.cdr import ClockEncoder, Float64ArrayDecoder, JointStateEncoder
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import (ERROR, OK, STATE_PUB_QOS, STATE_QOS, WARN, Diagnostics, declare,
                                   declare_cpu_affinity, declare_realtime_priority, load_model,
-                                  non_negative, one_of, positive, run_node, stamp_key_ns,
-                                  steady_clock, topic_name)
+                                  non_negative, one_of, positive, run_node, set_attribute,
+                                  stamp_key_ns, steady_clock, topic_name)
 
 
 LATENCY_RING = 4096  # realtime: state → command latencies kept for the statistics
@@ -103,15 +109,16 @@ class SimArm(Node):
                                         "long (wall), s", check=positive)
         max_rate = declare(self, "lockstep_max_rate", 0.0, "lockstep: at most this many ticks "
                            "per wall second (0 = as fast as the loop goes); pacing only, the "
-                           "dynamics are unchanged", check=non_negative)
-        self._pace_ns = int(round(1e9 / max_rate)) if max_rate > 0 else 0
-        self._next_ns = 0
+                           "dynamics are unchanged", check=non_negative,
+                           on_change=self._set_max_rate)
+        self._set_max_rate(max_rate)
         self.command_timeout = declare(self, "command_timeout", 0.05, "realtime: apply the safe "
                                        "action after this long without a fresh command, s",
-                                       check=positive)
+                                       check=positive, on_change=self._set_command_timeout)
         self.safe_damping = declare(self, "safe_damping", 10.0, "realtime safe action: "
                                     "damping rate d in tau = g(q) - d*M(q)*v, 1/s",
-                                    check=non_negative)
+                                    check=non_negative,
+                                    on_change=set_attribute(self, "safe_damping"))
         state_topic = declare(self, "joint_states_topic", "/joint_states", "published state",
                               check=topic_name)
         cmd_topic = declare(self, "command_topic", "/effort_controller/commands",
@@ -194,7 +201,7 @@ class SimArm(Node):
                 raise UserError(f"{self.NODE_NAME}: use_sim_time must be false in realtime mode "
                                 "(the loop runs on the steady clock)")
             self._clock_pub = None
-            self._timeout_ticks = max(1, int(round(self.command_timeout / self.dt)))
+            self._set_command_timeout(self.command_timeout)  # -> _timeout_ticks
             self._last_tick_wall = 0.0
             self._timer = _FixedRateLoop(self._realtime_tick, int(round(self.dt * 1e9)),
                                          self.context)
@@ -204,6 +211,17 @@ class SimArm(Node):
         self.get_logger().info(
             f"{self.mode} simulation of {n} joints ({', '.join(self.model.joint_names)}), "
             f"dt={self.dt:g} s, noise c={noise_c:g}, seed={seed}")
+
+    # ---- run-time parameter changes (declare(..., on_change=...)) ----------------------------
+    def _set_max_rate(self, max_rate: float) -> None:
+        """Pace lockstep at ``max_rate`` ticks per wall second (0 = unpaced) from now on."""
+        self._pace_ns = int(round(1e9 / max_rate)) if max_rate > 0 else 0
+        self._next_ns = 0  # restart the schedule
+
+    def _set_command_timeout(self, timeout: float) -> None:
+        """Apply the safe action after ``timeout`` s without a command (realtime) from now on."""
+        self.command_timeout = timeout
+        self._timeout_ticks = max(1, int(round(timeout / self.dt)))
 
     # ---- state publication ------------------------------------------------------------------
     def _publish_state(self) -> None:
