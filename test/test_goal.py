@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from aac_ros.core.goal import (REASONS, GoalRejected, parse_goal_file, parse_goals,
-                               validate_goal)
+from aac_ros.core.goal import (REASONS, STATE_REASONS, GoalRejected, parse_goal_file,
+                               parse_goals, validate_goal, validate_state)
 from aac_ros.errors import UserError
 
 NAMES = ["a", "b", "c"]
@@ -110,10 +110,39 @@ def test_start_in_past_beyond_tolerance():
     assert "in the past" in rejected("start_in_past", start_time=99.8)
 
 
+def test_start_too_late_beyond_max_start_delay():
+    assert check(start_time=110.0).start_time == 110.0  # exactly max_start_delay (10 s): fine
+    text = rejected("start_too_late", start_time=110.001)
+    assert "after now" in text and "max_start_delay 10" in text
+    # the stamp of the safety issue: header.stamp.sec = 2^31 - 1
+    rejected("start_too_late", start_time=float(2**31 - 1))
+    rejected("start_too_late", start_time=100.6, max_start_delay=0.5)
+    assert check(start_time=float(2**31 - 1), max_start_delay=math.inf).start_time == 2**31 - 1
+    assert check(start_time=None, max_start_delay=0.0).start_time == 100.0  # zero = now
+
+
 def test_every_reason_is_covered_by_a_test():
     tested = {"empty", "duplicate_joint", "unknown_joint", "missing_joint", "wrong_length",
-              "not_finite", "outside_limits", "bad_time", "horizon", "start_in_past"}
+              "not_finite", "outside_limits", "bad_time", "horizon", "start_in_past",
+              "start_too_late"}
     assert tested == set(REASONS)
+    assert "state_not_finite" in STATE_REASONS
+
+
+def test_validate_state_accepts_a_finite_state():
+    validate_state(NAMES, np.array([0.1, 0.2, 0.3]), np.zeros(3))
+
+
+@pytest.mark.parametrize("which, k", [("position", 1), ("velocity", 2)])
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_validate_state_names_the_non_finite_joint(which, k, bad):
+    q, v = np.array([0.1, 0.2, 0.3]), np.zeros(3)
+    (q if which == "position" else v)[k] = bad
+    with pytest.raises(GoalRejected) as info:
+        validate_state(NAMES, q, v)
+    text = str(info.value)
+    assert info.value.reason == "state_not_finite"
+    assert f"{which} of {NAMES[k]!r}" in text and "\n" not in text
 
 
 # ---- YAML -----------------------------------------------------------------------------------

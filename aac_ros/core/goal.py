@@ -22,7 +22,11 @@ from aac_ros.errors import UserError
 
 #: The rejection codes :func:`validate_goal` uses (``GoalRejected.reason``).
 REASONS = ("empty", "duplicate_joint", "unknown_joint", "missing_joint", "wrong_length",
-           "not_finite", "outside_limits", "bad_time", "horizon", "start_in_past")
+           "not_finite", "outside_limits", "bad_time", "horizon", "start_in_past",
+           "start_too_late")
+
+#: The rejection codes of :func:`validate_state` (the state a goal would be planned from).
+STATE_REASONS = ("no_state", "state_not_finite")
 
 
 class GoalRejected(UserError):
@@ -70,8 +74,8 @@ def validate_goal(joint_names: Sequence[str], positions: Sequence[Sequence[float
                   times: Sequence[float], *, model_joint_names: Sequence[str],
                   lower: np.ndarray, upper: np.ndarray, now: float,
                   start_time: float | None = None, max_horizon: float = 10.0,
-                  start_tolerance: float = 0.1, window: float = 0.0,
-                  goal_id: str = "", step: float | None = None) -> Goal:
+                  start_tolerance: float = 0.1, max_start_delay: float = 10.0,
+                  window: float = 0.0, goal_id: str = "", step: float | None = None) -> Goal:
     """Check a goal and return it in model joint order.
 
     Parameters
@@ -93,6 +97,10 @@ def validate_goal(joint_names: Sequence[str], positions: Sequence[Sequence[float
     start_tolerance
         A start up to this far in the past (s) is accepted (the controller enters the plan at
         the right step); further in the past is rejected.
+    max_start_delay
+        A start at most this far (s) after ``now`` is accepted; later is rejected
+        (``start_too_late``: e.g. a stamp of 2³¹ − 1 s would otherwise pre-empt the running
+        plan with one that never starts). ``math.inf`` = no limit.
     window
         Task window after the last point (s), counted in the horizon.
     step
@@ -169,7 +177,35 @@ def validate_goal(joint_names: Sequence[str], positions: Sequence[Sequence[float
         if start < now - start_tolerance:
             raise GoalRejected("start_in_past", f"start time is {now - start:.3g} s in the past "
                                f"(start_tolerance {start_tolerance:g} s)")
+        if start > now + max_start_delay:
+            raise GoalRejected("start_too_late", f"start time is {start - now:.6g} s after now "
+                               f"(max_start_delay {max_start_delay:g} s)")
     return Goal(goal_id=str(goal_id), targets=targets, times=t, start_time=start)
+
+
+def validate_state(joint_names: Sequence[str], q: np.ndarray, v: np.ndarray) -> None:
+    """Check that a joint state can be planned from (finite angles and velocities).
+
+    Parameters
+    ----------
+    joint_names
+        Names of the entries of ``q`` and ``v`` (for the message).
+    q, v
+        Joint angles (rad) and velocities (rad/s), the plan's ``x_0``.
+
+    Raises
+    ------
+    GoalRejected
+        ``state_not_finite``, naming the first joint whose angle or velocity is NaN/inf: a
+        plan from such a state would be garbage (and inverse kinematics from it fails).
+    """
+    for what, values in (("position", q), ("velocity", v)):
+        bad = np.flatnonzero(~np.isfinite(np.asarray(values, dtype=float)))
+        if bad.size:
+            k = int(bad[0])
+            name = joint_names[k] if k < len(joint_names) else f"#{k}"
+            raise GoalRejected("state_not_finite", f"the newest joint state is not finite "
+                               f"({what} of {name!r} is {float(values[k])}): cannot plan from it")
 
 
 #: The extra rejection codes of a hand goal (:func:`hand_goal_posture`, the planner's frame check)

@@ -52,8 +52,10 @@ STATE_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
-#: /aac/goal: reliable, volatile (a stale goal must not be replayed to a restarted planner).
-GOAL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+#: /aac/goal, /aac/goal_point: reliable, volatile (a stale goal must not be replayed to a
+#: restarted planner), deep (1000) on both sides: under a flood of goals every one must reach
+#: the planner, which answers each (accepted, rejected or superseded), none dropped unanswered.
+GOAL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 #: /diagnostics: as ros2 diagnostics (reliable, volatile), a little deeper for bursts of acks.

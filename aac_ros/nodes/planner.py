@@ -10,7 +10,9 @@ For each goal:
 
 1. validate it (:func:`aac_ros.core.goal.validate_goal`: joint names, lengths, NaN/inf, joint
    limits, increasing positive times, horizon ≤ ``max_horizon``, start not further in the past
-   than ``start_tolerance``); times are rounded to the step ``dt``;
+   than ``start_tolerance`` nor more than ``max_start_delay`` after now), and the newest joint
+   state it would be planned from (:func:`~aac_ros.core.goal.validate_state`: finite angles
+   and velocities); times are rounded to the step ``dt``;
 2. solve the paper's reach problem backwards in time
    (:func:`aac_ros.core.riccati.reach_problem` + :func:`~aac_ros.core.riccati.solve`): minimise
    ``E Σ_k γ^k h [(x_k − y_k)' p_k (x_k − y_k) + u_k' q u_k]`` with
@@ -22,8 +24,35 @@ For each goal:
    ``x_0 = [θ, 0, θ̇]`` (latest joint state) — and the expected (mean) trajectory from ``x_0``
    on ``/aac/plan`` (JointTrajectory, every ``plan_decimation`` steps);
 4. acknowledge on ``/diagnostics``: status ``aac_ros/planner/goal`` with keys ``goal_id``,
-   ``result`` (accepted | rejected) and, if rejected, ``reason`` (code) — level OK and message
-   ``accepted``, or level ERROR and message = the reason text (also logged).
+   ``result`` (accepted | rejected | superseded) and, if not accepted, ``reason`` (code) —
+   level OK and message ``accepted``; level ERROR and message = the reason text (also logged)
+   for a rejection; level WARN, reason ``superseded`` and ``superseded_by`` = the newer goal.
+
+Every goal gets exactly one answer, also under a flood, and a goal that is not accepted
+publishes nothing (the running plan goes on). The subscription callbacks only queue the goal
+(the goal QoS keeps up to 1000 in the reader, :data:`~aac_ros.nodes.common.GOAL_QOS`); a
+one-shot steady-clock timer (``GOAL_DELAY_S``, started by the first goal of a batch; the
+executor runs it after the goal callbacks already queued) takes *all* pending goals and
+validates them newest first: rejected ones get their reason, the first acceptable one is
+planned, and every older one is ``superseded`` (it would have been pre-empted by the newer one
+at once anyway; an invalid goal supersedes nothing, as it does not pre-empt). The answers of
+one batch go out in one ``DiagnosticArray`` *before* the solve (a flood of 1000 goals makes a
+few arrays, not 1000), then the chosen goal's acknowledgement after its policy is published.
+The delivery wait before replacing the latched policy/plan (:meth:`Planner._wait_delivered`) is
+bounded by ``delivery_timeout``, and by ``FLOOD_DELIVERY_WAIT_S`` when the batch held more than
+one goal, so a goal is answered at most about two solves and two such waits after it arrived.
+Reason codes besides :data:`~aac_ros.core.goal.REASONS`: ``no_state``, ``state_not_finite``,
+``solver`` (the solve failed), ``clock_restarted`` (see below) and ``internal_error`` (any
+unexpected exception while handling the goal, its one-line text as the message, logged at
+ERROR; the planner stays up).
+
+Clock restarts: the planner reads its ROS clock on every goal batch and diagnostics tick; when
+it went back (with ``use_sim_time``: the simulator restarted at 0), the latched ``/aac/policy``
+is replaced by a cancel (:meth:`aac_ros.core.policy.Policy.cancel`, T = 0, a new plan id,
+start = the new now) and ``/aac/plan`` by an empty trajectory, so no (re)connecting
+controller or display gets the plan of the earlier run; a warning is logged and a WARN status
+``aac_ros/planner/clock`` ("clock went back …: latched plan cancelled") published. Goals
+pending at that moment were stamped on the old clock: they are rejected ``clock_restarted``.
 
 Hand goals: ``/aac/goal_point`` (``geometry_msgs/PointStamped``: the hand target in the
 model's root frame, m; ``header.frame_id`` = that frame's name or empty; ``header.stamp`` =
@@ -37,7 +66,7 @@ Parameters that can change at run time (``ros2 param set``; checked as at start-
 value is refused with a reason; they apply from the next goal on): ``p_angle``,
 ``p_integral``, ``p_velocity``, ``q`` (validated together as
 :meth:`~aac_ros.core.riccati.ReachWeights.validate`), ``task_window``, ``noise_c``,
-``discount``, ``max_horizon``, ``start_tolerance``, ``plan_decimation``,
+``discount``, ``max_horizon``, ``start_tolerance``, ``max_start_delay``, ``plan_decimation``,
 ``point_goal_duration``, ``delivery_timeout``. All others (``urdf_path``, ``dt``, the topics,
 ``diagnostics_rate``, and rclpy's ``use_sim_time``) are read-only: restart the node to change
 them (:func:`aac_ros.nodes.common.declare`).
@@ -46,6 +75,8 @@ from __future__ import annotations
 
 import array
 import time
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Duration
@@ -56,14 +87,42 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from aac_ros.core.goal import GoalRejected, hand_goal_posture, validate_goal
+from aac_ros.core.goal import Goal, GoalRejected, hand_goal_posture, validate_goal, validate_state
 from aac_ros.errors import UserError
-from aac_ros.nodes.common import (ERROR, GOAL_QOS, LATCHED_QOS, OK, STATE_QOS, Diagnostics,
+from aac_ros.nodes.common import (ERROR, GOAL_QOS, LATCHED_QOS, OK, STATE_QOS, WARN, Diagnostics,
                                   JointStateView, LatestMessage, OnDemandSimTime, declare,
                                   load_model, non_negative, positive, run_node, set_attribute,
                                   set_stamp_ns, stamp_to_ns, steady_clock, topic_name)
 
 ACK_NAME = "aac_ros/planner/goal"
+#: Delay (s, steady clock) of the one-shot goal timer: a goal callback that finds nothing
+#: pending starts it, it answers what is pending then (the goals queued behind that one too).
+GOAL_DELAY_S = 0.001
+#: Longest delivery wait (s) before replacing the latched policy/plan when the goals came in a
+#: flood (more than one pending): delivery_timeout would hold up the answers of the next ones.
+FLOOD_DELIVERY_WAIT_S = 0.1
+
+
+@dataclass
+class _Pending:
+    """A goal received and not answered yet.
+
+    Attributes
+    ----------
+    seq
+        Its number among the goals received (``goal-<seq>`` when unnamed; the plan id).
+    goal_id
+        The id its acknowledgement carries.
+    msg
+        The ``JointTrajectory`` or ``PointStamped`` as received.
+    extra
+        Extra acknowledgement values (a hand goal's ``hand_target``).
+    """
+
+    seq: int
+    goal_id: str
+    msg: Any
+    extra: dict | None = None
 
 
 class Planner(Node):
@@ -122,6 +181,10 @@ class Planner(Node):
             "wait up to this long (s, wall) until every reader has acknowledged the previous "
             "one; 0 = do not wait", check=non_negative,
             on_change=set_attribute(self, "delivery_timeout"))
+        self.max_start_delay = declare(self, "max_start_delay", 10.0, "latest accepted goal "
+                                       "start after now, s (later: start_too_late)",
+                                       check=non_negative,
+                                       on_change=set_attribute(self, "max_start_delay"))
 
         from aac_ros.core.riccati import ReachWeights, warm_up
 
@@ -141,6 +204,11 @@ class Planner(Node):
         self.last_solve_ms = float("nan")
         self.last_result = ""
         self.undelivered = 0  # previous policy/plan not acknowledged within delivery_timeout
+        self.superseded = 0
+        self.clock_restarts = 0
+        self._pending: list[_Pending] = []  # goals received, not answered yet
+        self._clock_ns = -1                  # the ROS clock when last read (back = restart)
+        self._latched_plan = False           # a plan (not a cancel) is latched on the topics
 
         warm = warm_up()
         self.get_logger().info(f"numba warm-up {warm:.2f} s")
@@ -156,6 +224,9 @@ class Planner(Node):
         self.root_frame = self.model.root_frame  # the frame hand goals are given in
         self.create_subscription(PointStamped, point_topic, self._on_goal_point, GOAL_QOS)
         self.create_timer(1.0 / diag_rate, self._publish_diagnostics, clock=steady_clock())
+        self._goal_timer = self.create_timer(GOAL_DELAY_S, self._answer_goals,
+                                             clock=steady_clock())
+        self._goal_timer.cancel()  # one-shot: started by a goal callback (_queue)
         self.get_logger().info(f"ready: {n} joints, task window {self.window:g} s, p_angle "
                                f"{p_angle:g}, q {q:g}, max horizon {self.max_horizon:g} s")
 
@@ -178,74 +249,175 @@ class Planner(Node):
         """Use the discount time constant ``value`` (s; 0 = none) from the next goal."""
         self.discount = value if value > 0 else None
 
-    # ---- callbacks --------------------------------------------------------------------------
+    # ---- goals: queued by the callbacks, answered by the goal timer ------------------------
     def _read_state(self) -> bool:
         """Read the newest joint state into ``self._state``; False if there is none (usable)."""
         msg = self._latest_state.take()
         return msg is not None and self._state.read(msg)
 
     def _on_goal(self, msg: JointTrajectory) -> None:
+        """Queue a joint goal; :meth:`_answer_goals` answers it (module docstring)."""
         self.plan_id += 1
-        goal_id = msg.header.frame_id or f"goal-{self.plan_id}"
-        self._accept(goal_id, msg.header.stamp, lambda: (
-            msg.joint_names, [list(p.positions) for p in msg.points],
-            [p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec for p in msg.points]))
+        self._queue(_Pending(self.plan_id, msg.header.frame_id or f"goal-{self.plan_id}", msg))
 
     def _on_goal_point(self, msg: PointStamped) -> None:
+        """Queue a hand goal (id ``point-<k>``); :meth:`_answer_goals` answers it."""
         self.plan_id += 1
         self.point_goals += 1
-        xyz = [msg.point.x, msg.point.y, msg.point.z]
+        xyz = (msg.point.x, msg.point.y, msg.point.z)
+        self._queue(_Pending(self.plan_id, f"point-{self.point_goals}", msg, {
+            "hand_target": " ".join(f"{c:.6g}" for c in xyz)}))
 
-        def joint_goal():
+    def _queue(self, pending: _Pending) -> None:
+        """Add a goal to the pending ones; start the goal timer if it is the first."""
+        if not self._pending:
+            self._goal_timer.reset()
+        self._pending.append(pending)
+
+    def _answer_goals(self) -> None:
+        """Goal timer: answer every pending goal, plan at most one (the newest acceptable)."""
+        self._goal_timer.cancel()
+        if not self._pending:
+            return
+        batch, self._pending = self._pending, []
+        try:
+            statuses, chosen = self._triage(batch)
+        except Exception as exc:  # noqa: BLE001 - a goal must never kill the planner
+            text = f"internal error: {_one_line(exc)}"
+            statuses = [self._rejection(p, "internal_error", text) for p in batch]
+            chosen = None
+        if statuses:
+            self.diag.publish_many(statuses)
+        if chosen is not None:
+            wait = self.delivery_timeout if len(batch) == 1 else min(self.delivery_timeout,
+                                                                     FLOOD_DELIVERY_WAIT_S)
+            self._plan_and_answer(*chosen, wait)
+
+    def _triage(self, batch: list[_Pending]) -> tuple[list, tuple | None]:
+        """Validate newest first: the first acceptable goal is chosen, older ones superseded.
+
+        Returns the answers of the goals not chosen (arrival order: rejections with their
+        reason, ``superseded``) and ``(pending, Goal, start_ns)`` of the chosen one (or None).
+        """
+        now_ns, went_back = self._check_clock()
+        problem = ("clock_restarted", "the clock went back (simulation restarted?) while this "
+                   "goal was pending: send it again") if went_back else self._state_problem()
+        statuses, chosen = [], None
+        for i in range(len(batch) - 1, -1, -1):
+            p = batch[i]
+            try:
+                if problem is not None:
+                    raise GoalRejected(*problem)
+                goal, start_ns = self._validate(p, now_ns)
+            except GoalRejected as exc:
+                statuses.append(self._rejection(p, exc.reason, str(exc)))
+                continue
+            except Exception as exc:  # noqa: BLE001 - one bad goal, not a dead node
+                statuses.append(self._rejection(p, "internal_error",
+                                                f"internal error: {_one_line(exc)}"))
+                continue
+            chosen = (p, goal, start_ns)
+            statuses += [self._superseded(old, p) for old in reversed(batch[:i])]
+            break
+        statuses.reverse()
+        return statuses, chosen
+
+    def _state_problem(self) -> tuple[str, str] | None:
+        """``(reason, text)`` if the newest joint state cannot be planned from, else None."""
+        if not self._read_state():
+            return "no_state", "no joint state received yet: cannot plan"
+        try:
+            validate_state(self.model.joint_names, self._state.q, self._state.v)
+        except GoalRejected as exc:
+            return exc.reason, str(exc)
+        return None
+
+    def _validate(self, p: _Pending, now_ns: int) -> tuple[Goal, int]:
+        """The goal of ``p`` validated (:func:`validate_goal`) and its start (ns of ROS time)."""
+        msg = p.msg
+        start_ns = stamp_to_ns(msg.header.stamp)
+        if isinstance(msg, PointStamped):
             frame = msg.header.frame_id
             if frame not in ("", self.root_frame):
                 raise GoalRejected("unknown_frame", f"hand goal in frame {frame!r}: give it in "
                                    f"the model's root frame {self.root_frame!r} (or leave "
                                    "frame_id empty)")
+            xyz = [msg.point.x, msg.point.y, msg.point.z]
             target = hand_goal_posture(self.model, xyz, self._state.q)
-            return self.model.joint_names, [target.tolist()], [self.point_duration]
+            names, positions, times = (self.model.joint_names, [target.tolist()],
+                                       [self.point_duration])
+        else:
+            names = msg.joint_names
+            positions = [list(pt.positions) for pt in msg.points]
+            times = [pt.time_from_start.sec + 1e-9 * pt.time_from_start.nanosec
+                     for pt in msg.points]
+        goal = validate_goal(
+            names, positions, times, model_joint_names=self.model.joint_names,
+            lower=self.model.position_lower, upper=self.model.position_upper,
+            now=now_ns * 1e-9, start_time=start_ns * 1e-9 if start_ns else None,
+            max_horizon=self.max_horizon, start_tolerance=self.start_tolerance,
+            max_start_delay=self.max_start_delay, window=self.window, goal_id=p.goal_id,
+            step=self.dt)
+        return goal, start_ns or now_ns
 
-        self._accept(f"point-{self.point_goals}", msg.header.stamp, joint_goal,
-                     {"hand_target": " ".join(f"{c:.6g}" for c in xyz)})
-
-    def _accept(self, goal_id: str, stamp, joint_goal, extra: dict | None = None) -> None:
-        """Validate (``joint_goal()`` → names, positions, times) and plan, or reject."""
-        self._sim_time.update()
-        now_ns = self.get_clock().now().nanoseconds
+    def _plan_and_answer(self, p: _Pending, goal: Goal, start_ns: int, wait: float) -> None:
+        """Solve and publish the chosen goal, then acknowledge it (or reject it)."""
         try:
-            if not self._read_state():
-                raise GoalRejected("no_state", "no joint state received yet: cannot plan")
-            start_ns = stamp_to_ns(stamp)
-            names, positions, times = joint_goal()
-            goal = validate_goal(
-                names, positions, times,
-                model_joint_names=self.model.joint_names, lower=self.model.position_lower,
-                upper=self.model.position_upper, now=now_ns * 1e-9,
-                start_time=start_ns * 1e-9 if start_ns else None,
-                max_horizon=self.max_horizon, start_tolerance=self.start_tolerance,
-                window=self.window, goal_id=goal_id, step=self.dt)
-            start_ns = start_ns or now_ns
-        except GoalRejected as exc:
-            self._reject(goal_id, exc.reason, str(exc), extra)
-            return
-        try:
-            self._plan(goal, start_ns, extra)
+            t0 = time.perf_counter()
+            solution, policy, msg = self._solve(goal, p.seq, start_ns)
+            t1 = time.perf_counter()
         except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
-            self._reject(goal_id, "solver", f"planning failed: {exc}", extra)
+            self.diag.publish_many([self._rejection(p, "solver", f"planning failed: {exc}")])
+            return
+        except Exception as exc:  # noqa: BLE001 - a goal must never kill the planner
+            self.diag.publish_many([self._rejection(p, "internal_error",
+                                                    f"internal error: {_one_line(exc)}")])
+            return
+        self._wait_delivered(self._policy_pub, wait)
+        t2 = time.perf_counter()
+        self._policy_pub.publish(msg)
+        self._latched_plan = True
+        t3 = time.perf_counter()
+        self.last_solve_ms = (t1 - t0) * 1e3
+        self.accepted += 1
+        self.last_result = f"{goal.goal_id}: accepted"
+        self.diag.publish_many([Diagnostics.status(ACK_NAME, OK, "accepted", {
+            "goal_id": goal.goal_id, "result": "accepted", "plan_id": p.seq,
+            "start_time": f"{start_ns // 1_000_000_000}.{start_ns % 1_000_000_000:09d}",
+            "start_time_ns": str(start_ns), "steps": policy.steps,
+            "solve_ms": self.last_solve_ms, "delivery_wait_ms": (t2 - t1) * 1e3,
+            "publish_ms": (t3 - t2) * 1e3, **(p.extra or {})})])
+        self.get_logger().info(f"goal {goal.goal_id!r} accepted: plan {p.seq}, "
+                               f"{policy.steps} steps, solved in {self.last_solve_ms:.1f} ms, "
+                               f"published in {(t3 - t1) * 1e3:.1f} ms")
+        try:  # answered already: a failure here must not answer the goal a second time
+            x0 = np.concatenate([self._state.q, np.zeros(self.n), self._state.v])
+            plan_msg = self._plan_message(solution, x0, goal.goal_id, start_ns)
+            self._wait_delivered(self._plan_pub, wait)
+            self._plan_pub.publish(plan_msg)
+        except Exception as exc:  # noqa: BLE001
+            self.get_logger().error(f"goal {goal.goal_id!r}: expected trajectory not "
+                                    f"published: {_one_line(exc)}")
 
-    def _plan(self, goal, start_ns: int, extra: dict | None = None) -> None:
+    def _solve(self, goal: Goal, plan_id: int, start_ns: int):
+        """``(solution, policy, policy message)`` of a validated goal from the current state."""
         from aac_ros.core.policy import Policy
         from aac_ros.core.riccati import reach_problem, solve
 
-        t0 = time.perf_counter()
-        x0 = np.concatenate([self._state.q, np.zeros(self.n), self._state.v])
         problem = reach_problem(goal.targets, goal.times, dt=self.dt, window=self.window,
                                 weights=self.weights, noise_c=self.noise_c,
                                 discount=self.discount)
         solution = solve(problem)
         policy = Policy.from_solution(solution, problem.y[:, :, 0], goal.final_target,
-                                      self.plan_id, start_ns)
-        layout = "per_joint" if policy.per_joint else "full"  # README "Policy message"
+                                      plan_id, start_ns)
+        return solution, policy, self._policy_message(policy)
+
+    @staticmethod
+    def _policy_message(policy) -> Float64MultiArray:
+        """The ``/aac/policy`` message of ``policy`` (README "Policy message")."""
+        from aac_ros.core.policy import Policy
+
+        layout = "per_joint" if policy.per_joint else "full"
         data = policy.to_array(layout)
         msg = Float64MultiArray()
         msg.layout.data_offset = policy.header_size
@@ -255,29 +427,10 @@ class Planner(Node):
         buf = array.array("d")
         buf.frombytes(data.tobytes())
         msg.data = buf
-        t1 = time.perf_counter()
-        self._wait_delivered(self._policy_pub)
-        t2 = time.perf_counter()
-        self._policy_pub.publish(msg)
-        t3 = time.perf_counter()
-        self.last_solve_ms = (t1 - t0) * 1e3
-        self.accepted += 1
-        self.last_result = f"{goal.goal_id}: accepted"
-        self.diag.publish_many([Diagnostics.status(ACK_NAME, OK, "accepted", {
-            "goal_id": goal.goal_id, "result": "accepted", "plan_id": self.plan_id,
-            "start_time": f"{start_ns // 1_000_000_000}.{start_ns % 1_000_000_000:09d}",
-            "start_time_ns": str(start_ns), "steps": policy.steps,
-            "solve_ms": self.last_solve_ms, "delivery_wait_ms": (t2 - t1) * 1e3,
-            "publish_ms": (t3 - t2) * 1e3, **(extra or {})})])
-        self.get_logger().info(f"goal {goal.goal_id!r} accepted: plan {self.plan_id}, "
-                               f"{policy.steps} steps, solved in {self.last_solve_ms:.1f} ms, "
-                               f"published in {(t3 - t1) * 1e3:.1f} ms")
-        plan_msg = self._plan_message(solution, x0, goal.goal_id, start_ns)
-        self._wait_delivered(self._plan_pub)
-        self._plan_pub.publish(plan_msg)
+        return msg
 
-    def _wait_delivered(self, publisher) -> None:
-        """Wait (≤ ``delivery_timeout``) until every reader acknowledged the latched sample.
+    def _wait_delivered(self, publisher, timeout: float) -> None:
+        """Wait (≤ ``timeout`` s) until every reader acknowledged the latched sample.
 
         The policy and plan writers keep one sample (KEEP_LAST 1, transient-local: a late
         controller gets only the active plan). Publishing the next sample drops the previous
@@ -285,15 +438,15 @@ class Planner(Node):
         recorder, with 1.7 MB policies) lost a plan now and then (2 of 311 in a 10-minute
         soak; 14 of 600 in a 60 s stress at 10 plans/s, 0 with this wait, longest wait 90 ms).
         Usually the previous sample was acknowledged long ago and this returns at once.
+        ``timeout`` is ``delivery_timeout``, cut to ``FLOOD_DELIVERY_WAIT_S`` under a flood.
         """
-        if self.delivery_timeout <= 0:
+        if timeout <= 0:
             return
-        if not publisher.wait_for_all_acked(
-                RclpyDuration(nanoseconds=int(self.delivery_timeout * 1e9))):
+        if not publisher.wait_for_all_acked(RclpyDuration(nanoseconds=int(timeout * 1e9))):
             self.undelivered += 1
             self.get_logger().warning(
                 f"{publisher.topic_name}: the previous message was not acknowledged by every "
-                f"reader within {self.delivery_timeout:g} s; replacing it anyway")
+                f"reader within {timeout:g} s; replacing it anyway")
 
     def _plan_message(self, solution, x0: np.ndarray, goal_id: str, start_ns: int
                       ) -> JointTrajectory:
@@ -312,12 +465,57 @@ class Planner(Node):
             traj.points.append(pt)
         return traj
 
-    def _reject(self, goal_id: str, reason: str, text: str, extra: dict | None = None) -> None:
+    def _rejection(self, p: _Pending, reason: str, text: str):
+        """Count and log a rejection of ``p``; returns its acknowledgement status (ERROR)."""
         self.rejected += 1
-        self.last_result = f"{goal_id}: rejected: {text}"
-        self.get_logger().error(f"goal {goal_id!r} rejected: {text}")
-        self.diag.publish_many([Diagnostics.status(ACK_NAME, ERROR, text, {
-            "goal_id": goal_id, "result": "rejected", "reason": reason, **(extra or {})})])
+        self.last_result = f"{p.goal_id}: rejected: {text}"
+        self.get_logger().error(f"goal {p.goal_id!r} rejected: {text}")
+        return Diagnostics.status(ACK_NAME, ERROR, text, {
+            "goal_id": p.goal_id, "result": "rejected", "reason": reason, **(p.extra or {})})
+
+    def _superseded(self, p: _Pending, newer: _Pending):
+        """Count a goal superseded by ``newer``; returns its acknowledgement status (WARN)."""
+        self.superseded += 1
+        self.last_result = f"{p.goal_id}: superseded by {newer.goal_id}"
+        return Diagnostics.status(ACK_NAME, WARN, f"superseded by goal {newer.goal_id!r}: a "
+                                  "newer goal arrived before this one was planned", {
+                                      "goal_id": p.goal_id, "result": "superseded",
+                                      "reason": "superseded", "superseded_by": newer.goal_id,
+                                      **(p.extra or {})})
+
+    # ---- clock ----------------------------------------------------------------------------
+    def _check_clock(self) -> tuple[int, bool]:
+        """``(now_ns, went_back)``: read the ROS clock; if it went back, cancel the plan."""
+        self._sim_time.update()
+        now_ns = self.get_clock().now().nanoseconds
+        before_ns, self._clock_ns = self._clock_ns, now_ns
+        went_back = now_ns < before_ns
+        if went_back:
+            self._cancel_latched_plan(before_ns, now_ns)
+        return now_ns, went_back
+
+    def _cancel_latched_plan(self, before_ns: int, now_ns: int) -> None:
+        """The clock went back: replace the latched policy/plan by a cancel and say so."""
+        from aac_ros.core.policy import Policy
+
+        self.clock_restarts += 1
+        text = (f"clock went back from {before_ns * 1e-9:.3f} s to {now_ns * 1e-9:.3f} s "
+                "(simulation restarted?)")
+        if self._latched_plan:
+            self.plan_id += 1
+            self._policy_pub.publish(self._policy_message(
+                Policy.cancel(self.plan_id, self.n, now_ns)))
+            empty = JointTrajectory()
+            set_stamp_ns(empty.header.stamp, now_ns)
+            empty.joint_names = list(self.model.joint_names)
+            self._plan_pub.publish(empty)
+            self._latched_plan = False
+            text += f": latched plan cancelled (cancel message, plan {self.plan_id})"
+        else:
+            text += ": no latched plan to cancel"
+        self.get_logger().warning(text)
+        self.diag.publish(WARN, text, {"clock_restarts": self.clock_restarts,
+                                       "plan_id": self.plan_id}, suffix="clock")
 
     def close(self) -> None:
         """Destroy the helper nodes of the on-demand readers (called by ``run_node``)."""
@@ -325,12 +523,23 @@ class Planner(Node):
         self._sim_time.destroy()
 
     def _publish_diagnostics(self) -> None:
-        self._sim_time.update()
+        try:
+            self._check_clock()
+        except Exception as exc:  # noqa: BLE001 - the diagnostics must go on
+            self.get_logger().error(f"clock check failed: {_one_line(exc)}")
+        self._answer_goals()  # a safety net: the goal timer answers them long before
         self.diag.publish(OK, "ready" if self._read_state() else "waiting for joint states", {
-            "accepted": self.accepted, "rejected": self.rejected, "plan_id": self.plan_id,
-            "last_solve_ms": self.last_solve_ms, "last_result": self.last_result,
-            "undelivered": self.undelivered})
+            "accepted": self.accepted, "rejected": self.rejected,
+            "superseded": self.superseded, "pending": len(self._pending),
+            "plan_id": self.plan_id, "last_solve_ms": self.last_solve_ms,
+            "last_result": self.last_result, "undelivered": self.undelivered,
+            "clock_restarts": self.clock_restarts})
 
+
+def _one_line(exc: BaseException) -> str:
+    """An exception as one line of text: its type and message."""
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}"[:400] if text else type(exc).__name__
 
 def main(args: list[str] | None = None) -> int:
     """Run the ``planner`` node."""
