@@ -127,6 +127,22 @@ class Stack:
         return {n: p.returncode for n, p in self.procs.items()}
 
 
+def report_losses(prog: str, bag: Path) -> None:
+    """Print what the recorder knows it missed (``metadata.yaml`` custom_data), if a bag."""
+    from aac_ros.bag.reader import format_losses, parse_metadata, recorded_losses
+
+    try:
+        info, _ = parse_metadata(bag)
+    except UserError:
+        return
+    lost = recorded_losses(info)
+    if lost is None:
+        return
+    text = format_losses(lost)
+    print(f"{prog}: recorder: messages known lost: {text}", flush=True,
+          file=sys.stderr if text != "none" else sys.stdout)
+
+
 class _Stop:
     """SIGINT/SIGTERM → flag (the stack then stops its children itself)."""
 
@@ -200,6 +216,8 @@ def up_main(argv: Sequence[str] | None = None) -> int:
         codes = stack.stop()
         stop.restore()
     print(f"aac-ros up: stopped ({', '.join(f'{n}={c}' for n, c in codes.items())})", flush=True)
+    if not ns.no_record:
+        report_losses("aac-ros up", out / "bag")
     return code
 
 
@@ -379,6 +397,7 @@ def demo_main(argv: Sequence[str] | None = None) -> int:
             print(f"aac-ros demo: the bag could only be read in part ({len(rec.t)} joint "
                   f"states): {rec.error}", file=sys.stderr)
             code = code or 1
+    report_losses("aac-ros demo", bag)
     print(f"aac-ros demo: bag {bag}; node logs in {out / 'logs'}")
     return code
 

@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from aac_ros.bag import BagWriter, open_bag, read_messages, repair
+from aac_ros.bag import BagWriter, format_info, open_bag, read_messages, repair
 from aac_ros.bag import schema
 from aac_ros.bag.cli import info_main, main as bag_main, repair_main
 from aac_ros.bag.writer import header_stamp_ns
@@ -334,6 +334,24 @@ def test_cli_functions_in_process(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert bag_main(["info", str(tmp_path / "b")]) == 0
     assert f"Messages:          {len(written)}\n" in capsys.readouterr().out
     assert bag_main(["frobnicate"]) == 2
+
+
+def test_losses_in_metadata_printed_by_info_and_stack(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from aac_ros.bag.writer import LOST_KEY
+    from aac_ros.stack import report_losses
+
+    with BagWriter(tmp_path / "b", custom_data={
+            LOST_KEY: '{"/joint_states": 3, "/clock": 0}'}) as w:
+        w.add_topic("/joint_states", JS, QOS_RELIABLE)
+        w.write("/joint_states", joint_state_cdr(0), 1)
+    assert "Known lost:        3 (/joint_states: 3)" in format_info(open_bag(tmp_path / "b"))
+    report_losses("aac-ros up", tmp_path / "b")
+    assert "aac-ros up: recorder: messages known lost: 3 (/joint_states: 3)" in capsys.readouterr().err
+    make_bag(tmp_path / "plain", n=3)  # not from the recorder: nothing said
+    assert "Known lost" not in format_info(open_bag(tmp_path / "plain"))
+    report_losses("aac-ros up", tmp_path / "plain")
+    assert capsys.readouterr() == ("", "")
 
 
 if __name__ == "__main__":  # pragma: no cover

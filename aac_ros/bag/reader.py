@@ -21,7 +21,7 @@ from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
 from mcap.stream_reader import CRCValidationError
 
-from aac_ros.bag.writer import METADATA_FILE, TopicInfo
+from aac_ros.bag.writer import LOST_KEY, METADATA_FILE, TopicInfo
 from aac_ros.errors import UserError
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -225,6 +225,41 @@ def summary_counts(bag: Bag) -> dict[str, int]:
     return counts
 
 
+def recorded_losses(info: dict[str, Any]) -> dict[str, int] | None:
+    """Per-topic messages the recorder knows it missed, from ``custom_data``.
+
+    Parameters
+    ----------
+    info : dict
+        The ``rosbag2_bagfile_information`` mapping of ``metadata.yaml``.
+
+    Returns
+    -------
+    dict of str to int, or None
+        Topic -> count; None if the bag has no such record (not written by the recorder)
+        or it is malformed.
+    """
+    import json
+
+    custom = info.get("custom_data")
+    text = custom.get(LOST_KEY) if isinstance(custom, dict) else None
+    if not isinstance(text, str):
+        return None
+    try:
+        lost = json.loads(text)
+        return {str(k): int(v) for k, v in lost.items()}
+    except (ValueError, TypeError, AttributeError, RecursionError):
+        return None
+
+
+def format_losses(lost: dict[str, int]) -> str:
+    """``"none"`` or ``"N (topic: n, ...)"`` for the topics with losses."""
+    total = sum(lost.values())
+    if not total:
+        return "none"
+    return f"{total} ({', '.join(f'{t}: {n}' for t, n in sorted(lost.items()) if n)})"
+
+
 def format_info(bag: Bag) -> str:
     """A human summary of a bag, like ``ros2 bag info``."""
     counts = summary_counts(bag)
@@ -244,6 +279,9 @@ def format_info(bag: Bag) -> str:
         t = bag.topics.get(name)
         kind = t.type if t else "?"
         lines.append(f"  {name:<32} {kind:<40} {counts.get(name, 0):>9} msgs")
+    lost = recorded_losses(bag.metadata)
+    if lost is not None:
+        lines.append(f"Known lost:        {format_losses(lost)}")
     mismatch = [n for n in names
                 if (bag.topics[n].message_count if n in bag.topics else 0) != counts.get(n, 0)]
     if mismatch or sum(counts.values()) != bag.message_count:

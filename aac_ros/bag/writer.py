@@ -44,6 +44,9 @@ PROFILE = "ros2"
 LIBRARY = "aac_ros"
 _COMPRESSION = {"none": CompressionType.NONE, "": CompressionType.NONE,
                 "zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}
+#: ``custom_data`` keys the recorder fills: per-topic losses (a JSON object) and their sum.
+LOST_KEY = "aac_ros.lost_messages"
+LOST_TOTAL_KEY = "aac_ros.lost_messages_total"
 # RMW_DURATION_INFINITE, as rosbag2 writes it.
 INFINITE_NS = 2**63 - 1
 

@@ -12,13 +12,26 @@ recorder``). Parameters (defaults in ``config/recorder.yaml``):
     See :class:`aac_ros.bag.BagWriter`; a ``kill -9`` loses at most one chunk.
 ``queue_depth`` (int), ``poll_period`` (s), ``diagnostics_period`` (s), ``include_hidden``.
 
-How it works: a timer (steady clock, so it also runs before ``/clock`` arrives) polls the
-ROS graph (``get_topic_names_and_types``); each newly seen selected topic with at least one
-publisher gets a *raw* subscription (``raw=True``: the callback receives the CDR bytes, which
-are recorded unchanged). Its QoS adapts to the publishers, as rosbag2 does: reliable only if
-all publishers are reliable, transient-local only if all are (so a late recorder still gets
-latched messages such as ``/aac/policy``). The publishers' QoS profiles are stored as the
-topic's ``offered_qos_profiles``.
+How it works: at start-up the recorder subscribes to every selected topic of the stack
+(:data:`CONTRACT_TOPICS`, with the stack's types and QoS), as ``ros2 bag record --topics``
+does, so a message published once as soon as its publisher has matched the recorder is
+recorded. A timer (steady clock, so it also runs before ``/clock`` arrives) polls the ROS
+graph (``get_topic_names_and_types``); each newly seen selected topic with at least one
+publisher gets a subscription too. Subscriptions are *raw* (``raw=True``: the callback
+receives the CDR bytes, which are recorded unchanged). The QoS of a topic found by the poll
+adapts to its publishers, as rosbag2 does: reliable only if all publishers are reliable,
+transient-local only if all are (so a late recorder still gets latched messages such as
+``/aac/policy``). When a publisher appears later that the subscription cannot connect to (a
+volatile publisher after a latched one, a best-effort one after reliable ones), the
+subscription is re-created with the weaker QoS and a warning says so; the old one is kept
+until the new one has matched, and a message both deliver is written once. A topic enters
+the bag with its first publisher or message; the publishers' QoS profiles are stored as its
+``offered_qos_profiles``.
+
+Losses: per topic, the messages the rmw reports lost (message-lost events) plus the gaps of
+exactly periodic stamps (:class:`PeriodGaps`: lockstep ``/joint_states`` and ``/clock``), on
+``/diagnostics`` (``lost <topic>``, level WARN when any) and in ``metadata.yaml``
+``custom_data`` (:data:`LOST_KEY`, :data:`LOST_TOTAL_KEY`).
 
 Log time = receive time read from the node clock, ``self.get_clock().now()``: system time by
 default, sim time (``/clock``) when ``use_sim_time`` is true (messages received before the
@@ -33,25 +46,30 @@ are published on ``/diagnostics`` every ``diagnostics_period`` seconds.
 from __future__ import annotations
 
 import datetime
+import json
 import re
 import sys
+from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rcl_interfaces.msg import ParameterDescriptor
 
 from aac_ros.bag import schema
-from aac_ros.bag.writer import BagWriter
+from aac_ros.bag.writer import LOST_KEY, LOST_TOTAL_KEY, BagWriter, header_stamp_ns
 from aac_ros.errors import UserError
-from aac_ros.nodes.common import declare_realtime_priority, run_node
+from aac_ros.nodes.common import (CLOCK_QOS, DIAG_QOS, GOAL_QOS, LATCHED_QOS, STATE_PUB_QOS,
+                                  declare_realtime_priority, run_node)
 from aac_ros.paths import config_path
 
 NODE_NAME = "recorder"
+CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 
 # name -> (default, description)
 PARAMETERS: dict[str, tuple[Any, str]] = {
@@ -113,11 +131,39 @@ def _compile(patterns: Sequence[str], what: str) -> list[re.Pattern[str]]:
     return out
 
 
+#: The topics of the stack (the nodes' default topic names): message type and the QoS the
+#: stack's publishers offer (aac_ros.nodes.common). The recorder subscribes to the selected
+#: ones at start-up, as ``ros2 bag record --topics`` does, so that a message published once
+#: right after its publisher has matched the recorder (``send_goal``) is not missed.
+CONTRACT_TOPICS: dict[str, tuple[str, QoSProfile]] = {
+    "/joint_states": ("sensor_msgs/msg/JointState", STATE_PUB_QOS),
+    "/effort_controller/commands": ("std_msgs/msg/Float64MultiArray", STATE_PUB_QOS),
+    "/clock": ("rosgraph_msgs/msg/Clock", CLOCK_QOS),
+    "/aac/goal": ("trajectory_msgs/msg/JointTrajectory", GOAL_QOS),
+    "/aac/goal_point": ("geometry_msgs/msg/PointStamped", GOAL_QOS),
+    "/aac/policy": ("std_msgs/msg/Float64MultiArray", LATCHED_QOS),
+    "/aac/plan": ("trajectory_msgs/msg/JointTrajectory", LATCHED_QOS),
+    "/diagnostics": ("diagnostic_msgs/msg/DiagnosticArray", DIAG_QOS),
+}
+#: Longest time (s) an old subscription is kept next to its QoS-adapted replacement.
+SWAP_MAX_S = 5.0
+
+
 def adapt_qos(endpoints: Sequence[Any], depth: int) -> QoSProfile:
     """The subscription QoS that connects to all publishers (rosbag2's rule).
 
-    Reliable iff every publisher is reliable; transient-local iff every publisher is
-    transient-local; keep-last ``depth``.
+    Parameters
+    ----------
+    endpoints : sequence of rclpy.topic_endpoint_info.TopicEndpointInfo
+        The topic's publishers (``qos_profile`` is read).
+    depth : int
+        History depth of the subscription.
+
+    Returns
+    -------
+    QoSProfile
+        Reliable iff every publisher is reliable; transient-local iff every publisher is
+        transient-local; keep-last ``depth``.
     """
     profiles = [e.qos_profile for e in endpoints]
     reliable = bool(profiles) and all(
@@ -128,6 +174,129 @@ def adapt_qos(endpoints: Sequence[Any], depth: int) -> QoSProfile:
         history=HistoryPolicy.KEEP_LAST, depth=depth,
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
         durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+def compatible(offered: QoSProfile, requested: QoSProfile) -> bool:
+    """Whether a publisher offering ``offered`` connects to a subscription ``requested``.
+
+    Only reliability and durability are compared (the stack sets no deadline or liveliness):
+    a reliable subscription needs a reliable publisher, a transient-local one a
+    transient-local publisher.
+    """
+    if (requested.reliability == ReliabilityPolicy.RELIABLE
+            and offered.reliability != ReliabilityPolicy.RELIABLE):
+        return False
+    return not (requested.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                and offered.durability != DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def _weaker(a: QoSProfile, b: QoSProfile) -> QoSProfile:
+    """Per policy the less demanding of two subscription profiles (depth of ``a``)."""
+    reliable = (a.reliability == ReliabilityPolicy.RELIABLE
+                and b.reliability == ReliabilityPolicy.RELIABLE)
+    latched = (a.durability == DurabilityPolicy.TRANSIENT_LOCAL
+               and b.durability == DurabilityPolicy.TRANSIENT_LOCAL)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=a.depth,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+def _qos_text(profile: QoSProfile) -> str:
+    return f"{profile.reliability.name.lower()}/{profile.durability.name.lower()}"
+
+
+def _ignore_event(_info: Any) -> None:
+    """Incompatible-QoS events: the graph poll adapts the subscription (and says so)."""
+
+
+class PeriodGaps:
+    """Counts messages missing from a stream whose stamps advance by exactly one period.
+
+    Lockstep ``/joint_states`` and ``/clock`` advance by exactly ``dt`` per message, so a
+    stamp step of ``k`` periods means ``k - 1`` messages were not received. The period is
+    learnt: three equal consecutive steps arm the counter; a step that is not a whole number
+    of periods disarms it (a real-time stream, whose wall-clock stamps jitter, never arms it:
+    there a gap cannot be told from a late message). Repeated stamps (a re-published state)
+    are ignored; a stamp going back (a restarted simulator) starts over.
+    """
+
+    ARM_STEPS = 3
+
+    def __init__(self) -> None:
+        self.lost = 0
+        self.armed_once = False
+        self._last = -1
+        self._period = 0
+        self._candidate = 0
+        self._run = 0
+
+    def add(self, stamp_ns: int) -> None:
+        """Account for one received stamp (ns)."""
+        step = stamp_ns - self._last
+        if self._last < 0 or step < 0:
+            self._last, self._period, self._candidate, self._run = stamp_ns, 0, 0, 0
+            return
+        if step == 0:
+            return
+        self._last = stamp_ns
+        period = self._period
+        if period:
+            if step == period:
+                return
+            if step % period == 0:
+                self.lost += step // period - 1
+                return
+            self._period = 0
+        if step == self._candidate:
+            self._run += 1
+            if self._run >= self.ARM_STEPS:
+                self._period, self.armed_once = step, True
+        else:
+            self._candidate, self._run = step, 1
+
+
+class _Topic:
+    """Recording state of one topic: its subscription(s), bag registration, losses."""
+
+    def __init__(self, name: str, type_name: str, msg_class: type, qos: QoSProfile,
+                 stamped: bool, header_first: bool) -> None:
+        self.name = name
+        self.type_name = type_name
+        self.msg_class = msg_class
+        self.qos = qos
+        self.stamped = stamped            # a leading header.stamp / Time: gaps are counted
+        self.header_first = header_first  # publish time = that stamp
+        self.sub: Any = None
+        self.sub_slot = 0                 # 0/1: which side of a swap ``sub`` is
+        self.old_sub: Any = None          # replaced subscription, kept until the new matches
+        self.swap_started = 0.0
+        self.dedupe: dict[int, Counter] | None = None
+        self.registered = False
+        self.rmw_lost = 0
+        self.gaps = PeriodGaps()
+        self.foreign_types: set[str] = set()
+
+    @property
+    def lost(self) -> int:
+        """Messages known to be missing: rmw message-lost events + stamp-period gaps."""
+        return self.rmw_lost + self.gaps.lost
+
+    def duplicate(self, data: bytes, slot: int) -> bool:
+        """During a subscription swap both subscriptions may receive a message: keep it once.
+
+        Each subscription's messages form a multiset; a message the *other* subscription
+        already delivered is dropped (one for one), else it is written and remembered.
+        """
+        seen = self.dedupe
+        if seen is None:
+            return False
+        other = seen[1 - slot]
+        if other[data] > 0:
+            other[data] -= 1
+            return True
+        seen[slot][data] += 1
+        return False
 
 
 class Recorder(Node):
@@ -150,19 +319,26 @@ class Recorder(Node):
         self._exclude = _compile(p["exclude"], "exclude")
         self._include_hidden = bool(p["include_hidden"])
         self._depth = int(p["queue_depth"])
-        self._recording: dict[str, Any] = {}
+        self._swap_min_s = max(1.0, 2 * float(p["poll_period"]))
+        self._recording: dict[str, _Topic] = {}
         self._skipped: set[str] = set()
         self._clock = self.get_clock()
-        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         from diagnostic_msgs.msg import DiagnosticArray
 
-        self._diag_pub = self.create_publisher(DiagnosticArray, p["diagnostics_topic"], 10)
-        self._poll_timer = self.create_timer(p["poll_period"], self.poll_graph, clock=steady)
+        self._diag_pub = self.create_publisher(DiagnosticArray, p["diagnostics_topic"], DIAG_QOS)
+        self._poll_timer = self.create_timer(p["poll_period"], self.poll_graph,
+                                             clock=self._steady)
         self._diag_timer = (self.create_timer(p["diagnostics_period"], self.publish_diagnostics,
-                                              clock=steady)
+                                              clock=self._steady)
                             if p["diagnostics_period"] > 0 else None)
         self.get_logger().info(f"recording to {self.writer.path}")
         try:
+            for topic, (type_name, offered) in CONTRACT_TOPICS.items():
+                if self.selected(topic):
+                    self._subscribe(topic, type_name, QoSProfile(
+                        history=HistoryPolicy.KEEP_LAST, depth=self._depth,
+                        reliability=offered.reliability, durability=offered.durability))
             self.poll_graph()
         except BaseException:
             self.writer.close()
@@ -193,60 +369,162 @@ class Recorder(Node):
         return not any(r.fullmatch(topic) for r in self._exclude)
 
     def poll_graph(self) -> None:
-        """Subscribe to selected topics that have publishers and no subscription yet."""
+        """Subscribe to new selected topics that have publishers; adapt the QoS of recorded
+        topics to newly seen publishers; finish subscription swaps."""
+        for rec in list(self._recording.values()):
+            self._check_topic(rec)
         for topic, types in self.get_topic_names_and_types():
             if topic in self._recording or topic in self._skipped or not self.selected(topic):
                 continue
             endpoints = self.get_publishers_info_by_topic(topic)
             if not endpoints or not types:
                 continue
-            self._subscribe(topic, types[0], endpoints)
+            type_name = endpoints[0].topic_type or types[0]
+            endpoints = [e for e in endpoints if e.topic_type == type_name]
+            rec = self._subscribe(topic, type_name, adapt_qos(endpoints, self._depth))
+            if rec is not None:
+                self._register(rec, endpoints)
 
-    def _subscribe(self, topic: str, type_name: str, endpoints: Sequence[Any]) -> None:
+    def _publishers_of(self, rec: _Topic) -> list[Any]:
+        """The topic's publishers of the recorded type (warns once per other type)."""
+        out = []
+        for e in self.get_publishers_info_by_topic(rec.name):
+            try:
+                same = schema.normalize_type(e.topic_type) == rec.type_name
+            except UserError:
+                same = False
+            if same:
+                out.append(e)
+            elif e.topic_type not in rec.foreign_types:
+                rec.foreign_types.add(e.topic_type)
+                self.get_logger().warning(
+                    f"{rec.name}: a publisher of type {e.topic_type} is not recorded "
+                    f"(the topic is recorded as {rec.type_name})")
+        return out
+
+    def _check_topic(self, rec: _Topic) -> None:
+        endpoints = self._publishers_of(rec)
+        if endpoints and not rec.registered:
+            self._register(rec, endpoints)
+        if rec.old_sub is not None:
+            waited = (self._steady.now().nanoseconds * 1e-9) - rec.swap_started
+            matched = rec.sub.get_publisher_count() >= len(endpoints)
+            if (matched and waited >= self._swap_min_s) or waited >= SWAP_MAX_S:
+                self.destroy_subscription(rec.old_sub)
+                rec.old_sub, rec.dedupe = None, None
+            return
+        bad = [e for e in endpoints if not compatible(e.qos_profile, rec.qos)]
+        if not bad:
+            return
+        new_qos = _weaker(rec.qos, adapt_qos(endpoints, self._depth))
+        who = ", ".join(sorted({f"{e.node_namespace.rstrip('/')}/{e.node_name}" for e in bad}))
+        self.get_logger().warning(
+            f"{rec.name}: publisher(s) {who} offer QoS incompatible with the recording "
+            f"subscription ({_qos_text(rec.qos)}): re-subscribing with {_qos_text(new_qos)}")
+        rec.old_sub, rec.qos = rec.sub, new_qos
+        rec.dedupe = {0: Counter(), 1: Counter()}
+        rec.swap_started = self._steady.now().nanoseconds * 1e-9
+        rec.sub_slot = 1 - rec.sub_slot
+        rec.sub = self._create_subscription(rec, rec.sub_slot)
+
+    def _subscribe(self, topic: str, type_name: str, qos: QoSProfile) -> _Topic | None:
         try:
-            msg_class = schema.message_class(type_name)
-            self.writer.add_topic(topic, type_name, [e.qos_profile for e in endpoints])
+            full = schema.normalize_type(type_name)
+            msg_class = schema.message_class(full)
+            header_first = schema.starts_with_header(full)
         except UserError as exc:
             self._skipped.add(topic)
             self.get_logger().warning(f"not recording {topic}: {exc}")
+            return None
+        rec = _Topic(topic, full, msg_class, qos, header_first or full == CLOCK_TYPE,
+                     header_first)
+        rec.sub = self._create_subscription(rec, 0)
+        self._recording[topic] = rec
+        self.get_logger().info(f"recording {topic} [{full}] ({_qos_text(qos)})")
+        return rec
+
+    def _create_subscription(self, rec: _Topic, slot: int) -> Any:
+        write, now, register = self.writer.write, self._clock.now, self._register
+
+        def on_message(data: bytes) -> None:
+            if rec.dedupe is not None and rec.duplicate(data, slot):
+                return
+            if not rec.registered:
+                register(rec, None)
+            t = now().nanoseconds
+            stamp = header_stamp_ns(data) if rec.stamped else None
+            if stamp is not None:
+                rec.gaps.add(stamp)
+            write(rec.name, data, t, stamp if stamp is not None and rec.header_first else t)
+
+        def on_lost(info: Any) -> None:
+            rec.rmw_lost += int(info.total_count_change)
+
+        return self.create_subscription(
+            rec.msg_class, rec.name, on_message, rec.qos, raw=True,
+            event_callbacks=SubscriptionEventCallbacks(message_lost=on_lost,
+                                                       incompatible_qos=_ignore_event))
+
+    def _register(self, rec: _Topic, endpoints: Sequence[Any] | None) -> None:
+        """Add the topic to the bag, with the offered QoS of its publishers."""
+        if rec.registered:
             return
-        write, now = self.writer.write, self._clock.now
-
-        def on_message(data: bytes, _topic: str = topic) -> None:
-            write(_topic, data, now().nanoseconds)
-
-        self._recording[topic] = self.create_subscription(
-            msg_class, topic, on_message, adapt_qos(endpoints, self._depth), raw=True)
-        self.get_logger().info(f"recording {topic} [{type_name}]")
+        if endpoints is None:
+            endpoints = self._publishers_of(rec)
+        if endpoints:
+            offered: list[Any] = [e.qos_profile for e in endpoints]
+        elif rec.name in CONTRACT_TOPICS:
+            offered = [CONTRACT_TOPICS[rec.name][1]]
+        else:
+            offered = [rec.qos]
+        self.writer.add_topic(rec.name, rec.type_name, offered)
+        rec.registered = True
 
     # -- diagnostics ------------------------------------------------------------------------
+    def losses(self) -> dict[str, int]:
+        """Messages known to be missing per recorded topic (see :class:`_Topic.lost`)."""
+        return {t: rec.lost for t, rec in sorted(self._recording.items()) if rec.registered}
+
+    def _store_losses(self) -> dict[str, int]:
+        """Put the losses into the bag's ``custom_data`` (written with the next metadata)."""
+        lost = self.losses()
+        self.writer.custom_data[LOST_KEY] = json.dumps(lost, sort_keys=True)
+        self.writer.custom_data[LOST_TOTAL_KEY] = str(sum(lost.values()))
+        return lost
+
     def publish_diagnostics(self) -> None:
-        """Per-topic message counts as one DiagnosticStatus on the diagnostics topic."""
+        """Per-topic message counts and losses as one DiagnosticStatus (WARN if any loss)."""
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
         stats = self.writer.stats
+        lost = self._store_losses()
+        total = sum(lost.values())
         status = DiagnosticStatus(
-            level=DiagnosticStatus.OK, name=f"{self.get_name()}: bag",
-            hardware_id=str(self.writer.path),
+            level=DiagnosticStatus.WARN if total else DiagnosticStatus.OK,
+            name=f"{self.get_name()}: bag", hardware_id=str(self.writer.path),
             message=f"recording {len(self._recording)} topics, "
-                    f"{stats.message_count} messages")
+                    f"{stats.message_count} messages, {total} lost")
         status.values = [KeyValue(key="bag_path", value=str(self.writer.path)),
                          KeyValue(key="messages", value=str(stats.message_count)),
+                         KeyValue(key="lost", value=str(total)),
                          KeyValue(key="chunks_flushed", value=str(self.writer.chunks_flushed)),
                          KeyValue(key="bytes_flushed", value=str(self.writer.bytes_written))]
         status.values += [KeyValue(key=f"count {t}", value=str(n))
                           for t, n in sorted(stats.per_topic.items())]
+        status.values += [KeyValue(key=f"lost {t}", value=str(n)) for t, n in lost.items()]
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self._clock.now().to_msg()
         self._diag_pub.publish(msg)
 
     def close(self) -> None:
-        """Finish the bag (idempotent)."""
+        """Finish the bag, with the losses in its metadata (idempotent)."""
         if not self.writer.closed:
+            lost = self._store_losses()
             self.writer.close()
             if self.context.ok():  # after SIGINT the context (and /rosout) is gone
                 self.get_logger().info(
-                    f"bag {self.writer.path} closed: {self.writer.stats.message_count} messages")
+                    f"bag {self.writer.path} closed: {self.writer.stats.message_count} "
+                    f"messages, {sum(lost.values())} known lost")
 
 
 def default_params_args(args: Sequence[str] | None, config_name: str) -> list[str]:

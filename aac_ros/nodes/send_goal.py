@@ -38,6 +38,12 @@ from aac_ros.errors import UserError
 from aac_ros.nodes.common import DIAG_QOS, GOAL_QOS, STATE_QOS, set_stamp_ns, stamp_to_ns
 
 ACK_NAME = "aac_ros/planner/goal"
+#: Longest wait (s) for a goal publisher to match every subscription seen on the graph.
+MATCH_TIMEOUT = 5.0
+#: How long (s) the graph's subscription count and the matched count must be steady first.
+SETTLE_S = 0.5
+#: How long (s) after start-up the graph is taken to show every participant.
+DISCOVERY_S = 3.2
 
 
 @dataclass
@@ -91,6 +97,8 @@ class GoalClient:
         self._point_pub = node.create_publisher(PointStamped, goal_point_topic, GOAL_QOS)
         self._policy_topic = policy_topic
         self._acks: dict[str, Ack] = {}
+        self._match_seen: dict[str, tuple[tuple[int, int], float]] = {}
+        self._created = time.monotonic()
         self.latest_status: dict[str, dict[str, str]] = {}  # diagnostics: name -> values
         self.posture: dict[str, float] = {}
         self.state_ns = -1
@@ -142,6 +150,29 @@ class GoalClient:
         return (any((i.node_namespace, i.node_name) in planners for i in subs)
                 and self._pub.get_subscription_count() >= len(subs))
 
+    def matched_all(self, publisher) -> bool:
+        """Whether ``publisher`` has matched every subscription of its topic the graph shows
+        (the planner's *and* a recorder's), at least one, both counts have not changed for
+        :data:`SETTLE_S`, and this client has watched the graph for :data:`DISCOVERY_S`: a
+        process that has just started discovers the other processes one after the other,
+        up to a DDS announcement period (3 s with Fast DDS) apart, so the planner can be
+        known well before the recorder.
+        """
+        subs = len(self.node.get_subscriptions_info_by_topic(publisher.topic_name))
+        key = (subs, publisher.get_subscription_count())
+        now = time.monotonic()
+        seen = self._match_seen.get(publisher.topic_name)
+        if seen is None or seen[0] != key:
+            self._match_seen[publisher.topic_name] = seen = (key, now)
+        return (key[1] >= max(1, subs) and now - seen[1] >= SETTLE_S
+                and now - self._created >= DISCOVERY_S)
+
+    def wait_for_subscribers(self, publisher, timeout: float) -> bool:
+        """Wait (at most ``timeout`` s) until :meth:`matched_all`: a message published once
+        before a subscription has matched is lost to it (volatile QoS), e.g. to the recorder.
+        """
+        return self.wait_until(lambda: self.matched_all(publisher), timeout)
+
     def wait_for_planner(self, timeout: float) -> bool:
         """Wait until :meth:`planner_ready`."""
         return self.wait_until(self.planner_ready, timeout)
@@ -167,6 +198,7 @@ class GoalClient:
             pt.time_from_start = Duration(sec=sec, nanosec=nsec)
             msg.points.append(pt)
         self._acks.pop(goal_id, None)
+        self.wait_for_subscribers(self._pub, min(timeout, MATCH_TIMEOUT))
         self._pub.publish(msg)
         self.wait_until(lambda: goal_id in self._acks, timeout)
         return self._acks.get(goal_id)
@@ -175,8 +207,7 @@ class GoalClient:
                    timeout: float = 10.0) -> Ack | None:
         """Publish a hand goal (the model's root frame, m) and wait for the planner's
         acknowledgement (goal id ``point-<k>``, the first new one; None on timeout)."""
-        if self._point_pub.get_subscription_count() == 0:
-            self.wait_until(lambda: self._point_pub.get_subscription_count() > 0, timeout)
+        self.wait_for_subscribers(self._point_pub, min(timeout, MATCH_TIMEOUT))
         msg = PointStamped()
         set_stamp_ns(msg.header.stamp, start_ns)
         msg.header.frame_id = frame_id
