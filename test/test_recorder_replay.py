@@ -58,6 +58,10 @@ PUBLISHER = textwrap.dedent('''
 
     wait_for_subscriber(js)
     wait_for_subscriber(cmd)
+    while sim_clock and clock.get_subscription_count() < 2:  # the recording and the sim clock
+        if time.monotonic() > deadline:
+            sys.exit(3)
+        time.sleep(0.02)
     late, n_late, sent = None, 0, 0
     for i in range(n):
         if sim_clock:

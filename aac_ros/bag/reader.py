@@ -74,6 +74,8 @@ def _load_metadata(bag_dir: Path) -> dict[str, Any]:
     except yaml.YAMLError as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise UserError(f"{meta_path}: not valid YAML ({first})") from exc
+    except RecursionError:
+        raise UserError(f"{meta_path}: malformed (nested too deeply)") from None
     info = content.get("rosbag2_bagfile_information") if isinstance(content, dict) else None
     if not isinstance(info, dict):
         raise UserError(f"{meta_path}: no rosbag2_bagfile_information mapping")

@@ -28,8 +28,8 @@ from mcap.writer import CompressionType, Writer
 
 from aac_ros.bag import schema as schema_mod
 from aac_ros.bag.reader import DECODE_ERRORS, MAGIC, check_mcap_ends, find_mcap, parse_metadata
-from aac_ros.bag.writer import (LIBRARY, METADATA_FILE, PROFILE, TopicInfo, metadata_dict,
-                                write_metadata)
+from aac_ros.bag.writer import (LIBRARY, METADATA_FILE, PROFILE, RESERVE_FILE, TopicInfo,
+                                metadata_dict, write_metadata)
 from aac_ros.errors import UserError
 
 
@@ -168,7 +168,10 @@ def _copy(mcap_path: Path, report: RepairReport,
             report.rewritten = True
     finally:
         if out_file is not None:
-            out_file.close()
+            try:
+                out_file.close()
+            except OSError:  # a full disk: the buffer does not fit either
+                pass
         tmp.unlink(missing_ok=True)
     return scan, counts
 
@@ -244,6 +247,7 @@ def repair(path: str | os.PathLike, rewrite: bool = True) -> RepairReport:
                                      offered_qos_profiles=old.offered_qos_profiles,
                                      type_description_hash=old.type_description_hash,
                                      serialization_format=old.serialization_format)
+    (bag_dir / RESERVE_FILE).unlink(missing_ok=True)  # left by a killed recorder
     report.per_topic = {t.name: t.message_count for t in topics.values()}
     custom = (old_info or {}).get("custom_data") or {}
     write_metadata(bag_dir, metadata_dict(

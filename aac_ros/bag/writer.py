@@ -47,6 +47,9 @@ _COMPRESSION = {"none": CompressionType.NONE, "": CompressionType.NONE,
 #: ``custom_data`` keys the recorder fills: per-topic losses (a JSON object) and their sum.
 LOST_KEY = "aac_ros.lost_messages"
 LOST_TOTAL_KEY = "aac_ros.lost_messages_total"
+#: A file in the bag directory holding disk space for the end of the bag (removed on close).
+RESERVE_FILE = ".space-reserve"
+RESERVE_BYTES = 64 * 1024
 # RMW_DURATION_INFINITE, as rosbag2 writes it.
 INFINITE_NS = 2**63 - 1
 
@@ -180,9 +183,13 @@ def write_metadata(bag_dir: Path, content: Mapping[str, Any]) -> None:
     """Write ``metadata.yaml`` atomically (temporary file, then rename)."""
     path = Path(bag_dir) / METADATA_FILE
     tmp = path.with_name(METADATA_FILE + ".tmp")
-    tmp.write_text(yaml.safe_dump(dict(content), sort_keys=False, default_flow_style=False),
-                   encoding="utf-8")
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(yaml.safe_dump(dict(content), sort_keys=False, default_flow_style=False),
+                       encoding="utf-8")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # e.g. a full disk: no empty or partial temporary file
+        raise
 
 
 def header_stamp_ns(data: bytes | memoryview) -> int | None:
@@ -244,7 +251,11 @@ class BagWriter:
                 raise UserError(f"bag directory {self.path} already exists and is not empty")
             for old in list(self.path.glob("*.mcap")) + [self.path / METADATA_FILE]:
                 old.unlink(missing_ok=True)
-        self.path.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UserError(f"{self.path}: cannot create the bag directory: "
+                            f"{exc.strerror}") from None
         self.mcap_name = f"{self.path.name}_0.mcap"
         self.mcap_path = self.path / self.mcap_name
         self.chunk_size = int(chunk_size)
@@ -258,12 +269,31 @@ class BagWriter:
         self.stats = BagStats()
         self.chunks_flushed = 0
         self.closed = False
-        self._file = open(self.mcap_path, "wb")  # noqa: SIM115 - closed in close()
+        # Disk space kept free for the end of the bag: freed when a write fails (full disk),
+        # so that the MCAP end and metadata.yaml still fit.
+        self._reserve = self.path / RESERVE_FILE
+        try:
+            with open(self._reserve, "wb") as f:
+                f.write(bytes(RESERVE_BYTES))
+        except OSError as exc:
+            self._reserve.unlink(missing_ok=True)
+            raise UserError(f"{self.path}: cannot write in the bag directory: "
+                            f"{exc.strerror}") from None
+        self._good_size = 0             # file size at the end of the last complete chunk
+        self._good_counts: tuple[BagStats, dict[str, int]] = (BagStats(), {})
+        try:
+            self._file = open(self.mcap_path, "wb")  # noqa: SIM115 - closed in close()
+        except OSError as exc:
+            raise UserError(f"{self.mcap_path}: cannot create: {exc.strerror}") from None
         self._mcap = Writer(self._file, chunk_size=self.chunk_size,
                             compression=_COMPRESSION[compression])
-        self._mcap.start(profile=PROFILE, library=LIBRARY)
-        self._sync()
-        self._write_metadata()
+        try:
+            self._mcap.start(profile=PROFILE, library=LIBRARY)
+            self._sync()
+            self._good_size = self._file.tell()
+            self._write_metadata()
+        except OSError as exc:
+            self._fail(exc)
 
     # -- topics -----------------------------------------------------------------------------
     def add_topic(self, name: str, type_name: str, qos: Any = None) -> None:
@@ -301,7 +331,10 @@ class BagWriter:
         self.topics[name] = info
         self._sequence[name] = 0
         self.stats.per_topic[name] = 0
-        self._write_metadata()
+        try:
+            self._write_metadata()
+        except OSError as exc:
+            self._fail(exc)
 
     # -- messages ---------------------------------------------------------------------------
     def write(self, topic: str, data: bytes | memoryview, log_time_ns: int,
@@ -312,7 +345,7 @@ class BagWriter:
         stamp (types starting with a ``std_msgs/Header``) or the log time.
         """
         channel = self._channels.get(topic)
-        if channel is None:
+        if channel is None or self.closed:
             self._check_open()
             raise UserError(f"topic {topic} was not added to the bag")
         info = self.topics[topic]
@@ -321,9 +354,12 @@ class BagWriter:
                                else None) or log_time_ns
         before = self._file.tell()
         seq = self._sequence[topic] = (self._sequence[topic] + 1) & 0xFFFFFFFF
-        self._mcap.add_message(channel_id=channel, log_time=int(log_time_ns),
-                               data=bytes(data), publish_time=int(publish_time_ns),
-                               sequence=seq)
+        try:
+            self._mcap.add_message(channel_id=channel, log_time=int(log_time_ns),
+                                   data=bytes(data), publish_time=int(publish_time_ns),
+                                   sequence=seq)
+        except OSError as exc:
+            self._fail(exc)
         info.message_count += 1
         stats = self.stats
         stats.per_topic[topic] += 1
@@ -335,18 +371,31 @@ class BagWriter:
         stats.message_count += 1
         if self._file.tell() != before:  # the MCAP writer just closed a chunk
             self.chunks_flushed += 1
+            self._chunk_done()
+
+    def _chunk_done(self) -> None:
+        """A chunk was handed to the file: push it to disk, remember it as complete."""
+        try:
             self._sync()
+            self._good_size = self._file.tell()
+            self._good_counts = (BagStats(self.stats.message_count, self.stats.start_ns,
+                                          self.stats.end_ns, dict(self.stats.per_topic)),
+                                 {t: i.message_count for t, i in self.topics.items()})
             self._write_metadata()
+        except OSError as exc:
+            self._fail(exc)
 
     def flush(self) -> None:
         """Close the chunk in progress now and push it to disk (also updates metadata.yaml)."""
         self._check_open()
         before = self._file.tell()
-        self._mcap.flush()
+        try:
+            self._mcap.flush()
+        except OSError as exc:
+            self._fail(exc)
         if self._file.tell() != before:
             self.chunks_flushed += 1
-        self._sync()
-        self._write_metadata()
+        self._chunk_done()
 
     # -- closing ----------------------------------------------------------------------------
     def close(self) -> None:
@@ -356,16 +405,65 @@ class BagWriter:
         """
         if self.closed:
             return
-        self.closed = True
         try:
             content = self._metadata()
             self._mcap.add_metadata("rosbag2", {"serialized_metadata": yaml.safe_dump(
                 content["rosbag2_bagfile_information"], sort_keys=False)})
             self._mcap.finish()
             self._sync()
-        finally:
             self._file.close()
-        write_metadata(self.path, self._metadata())
+            write_metadata(self.path, self._metadata())
+        except OSError as exc:
+            self._fail(exc)
+        finally:
+            self.closed = True
+            if not self._file.closed:
+                self._file.close()
+            self._reserve.unlink(missing_ok=True)
+
+    def _fail(self, exc: OSError) -> None:
+        """A write failed (full disk, I/O error): end the bag at its last complete chunk.
+
+        The file is cut back to the end of the last chunk that was written whole, an MCAP
+        DataEnd and a footer without summary follow (readers then scan the chunks; `aac-ros
+        bag repair` adds the index), and ``metadata.yaml`` gets the counts of those chunks.
+
+        Raises
+        ------
+        UserError
+            Always: one line naming the file and the error.
+        """
+        self.closed = True
+        self._reserve.unlink(missing_ok=True)
+        try:
+            fd = os.dup(self._file.fileno())
+        except (OSError, ValueError):
+            fd = -1
+        try:
+            self._file.close()  # its buffer may not fit either: the tail is cut below anyway
+        except OSError:
+            pass
+        kept = "nothing kept"
+        if fd >= 0:
+            try:
+                os.ftruncate(fd, self._good_size)
+                if self._good_size:
+                    os.pwrite(fd, _summaryless_end(), self._good_size)
+                    os.fsync(fd)
+                    kept = "closed at its last complete chunk"
+            except OSError:
+                kept = "its end could not be written; run `aac-ros bag repair` when there is room"
+            finally:
+                os.close(fd)
+        self.stats, counts = self._good_counts
+        for name, info in self.topics.items():
+            info.message_count = counts.get(name, 0)
+        try:
+            write_metadata(self.path, self._metadata())
+        except OSError:
+            pass
+        raise UserError(f"{self.mcap_path}: cannot write: {exc.strerror or exc}; bag {kept} "
+                        f"({self.stats.message_count} messages)") from None
 
     def __enter__(self) -> "BagWriter":
         return self
@@ -395,3 +493,10 @@ class BagWriter:
 
     def _write_metadata(self) -> None:
         write_metadata(self.path, self._metadata())
+
+
+def _summaryless_end() -> bytes:
+    """MCAP DataEnd (no CRC) + Footer without summary + magic: a valid end for the chunks."""
+    data_end = struct.pack("<BQI", 0x0F, 4, 0)
+    footer = struct.pack("<BQQQI", 0x02, 20, 0, 0, 0)
+    return data_end + footer + b"\x89MCAP0\r\n"

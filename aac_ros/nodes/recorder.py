@@ -321,6 +321,7 @@ class Recorder(Node):
         self._depth = int(p["queue_depth"])
         self._swap_min_s = max(1.0, 2 * float(p["poll_period"]))
         self._recording: dict[str, _Topic] = {}
+        self.fault: UserError | None = None  # why recording stopped early (full disk, ...)
         self._skipped: set[str] = set()
         self._clock = self.get_clock()
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -455,7 +456,10 @@ class Recorder(Node):
             stamp = header_stamp_ns(data) if rec.stamped else None
             if stamp is not None:
                 rec.gaps.add(stamp)
-            write(rec.name, data, t, stamp if stamp is not None and rec.header_first else t)
+            try:
+                write(rec.name, data, t, stamp if stamp is not None and rec.header_first else t)
+            except UserError as exc:  # e.g. a full disk: the bag is closed, stop recording
+                self._stop_on_fault(exc)
 
         def on_lost(info: Any) -> None:
             rec.rmw_lost += int(info.total_count_change)
@@ -464,6 +468,13 @@ class Recorder(Node):
             rec.msg_class, rec.name, on_message, rec.qos, raw=True,
             event_callbacks=SubscriptionEventCallbacks(message_lost=on_lost,
                                                        incompatible_qos=_ignore_event))
+
+    def _stop_on_fault(self, exc: UserError) -> None:
+        """The bag cannot be written any more: remember why and shut the node down (the
+        writer has already ended the bag at its last complete chunk)."""
+        if self.fault is None:
+            self.fault = exc
+            self.context.try_shutdown()
 
     def _register(self, rec: _Topic, endpoints: Sequence[Any] | None) -> None:
         """Add the topic to the bag, with the offered QoS of its publishers."""
@@ -563,9 +574,20 @@ def bound_heap_growth(threshold: int = 128 * 1024) -> bool:
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    """Run the recorder until SIGINT/SIGTERM, then close the bag; returns the exit code."""
+    """Run the recorder until SIGINT/SIGTERM, then close the bag; returns the exit code
+    (2 with one line on stderr when the bag could not be written, e.g. a full disk)."""
     bound_heap_growth()
-    return run_node(Recorder, default_params_args(args, "recorder.yaml"))
+    made: list[Recorder] = []
+
+    def make() -> Recorder:
+        made.append(Recorder())
+        return made[-1]
+
+    code = run_node(make, default_params_args(args, "recorder.yaml"), prog=NODE_NAME)
+    if made and made[0].fault is not None:
+        print(f"{NODE_NAME}: error: {made[0].fault}", file=sys.stderr)
+        return 2
+    return code
 
 
 if __name__ == "__main__":
