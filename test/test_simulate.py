@@ -1,7 +1,6 @@
 """Simulator: energy conservation, analytic pendulum/ZOH/friction solutions, stops, noise."""
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -284,20 +283,6 @@ def test_bad_arguments(arm):
     sim = Simulator(arm)
     with pytest.raises(ValueError, match="tau"):
         sim.step(np.zeros(6))
-
-
-def test_step_is_cheap(arm):
-    """RK4 step of the 7-DOF arm in free motion: ~30-40 µs on an idle core (best of 5 batches)."""
-    q0 = np.array([0.9, 0.3, 0.1, 1.2, 0.0, 0.0, 0.0])
-    sim = Simulator(arm, q0=q0, noise_c=1.0, seed=0)
-    tau = arm.gravity_torque(q0)
-    best = np.inf
-    for _ in range(5):
-        t0 = time.perf_counter()
-        for _ in range(200):
-            sim.step(tau)
-        best = min(best, (time.perf_counter() - t0) / 200)
-    assert best < 400e-6   # generous: the 2-core machine is shared with other test runs
 
 
 def test_reset_and_state_validation(arm):

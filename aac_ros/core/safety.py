@@ -298,6 +298,7 @@ class SafeController:
         self.fault = ""            # reason code while in the safe state, else ""
         self.fault_text = ""
         self.last_fault = ""       # reason and text of the latest fault (kept after recovery)
+        self.last_fault_stamp_ns = -1  # the newest trusted stamp when it began
         self.faults = 0
         self.rejected_states = 0
         self.repeated_states = 0
@@ -400,6 +401,11 @@ class SafeController:
     policy_error: Optional[str] = None
     activated: Optional[Policy] = None
 
+    def fail(self, reason: str, text: str) -> None:
+        """Enter the safe state from outside (e.g. the node's callback failed): see
+        :meth:`_enter_fault`."""
+        self._enter_fault(reason, text)
+
     def _enter_fault(self, reason: str, text: str) -> None:
         """Drop the plan; report once per fault (not per sample)."""
         self.tracker.drop_plan()
@@ -408,6 +414,7 @@ class SafeController:
             return
         self.fault, self.fault_text = reason, text
         self.last_fault = f"{reason}: {text}"
+        self.last_fault_stamp_ns = self.gate.last_ns
         self.faults += 1
         if self.on_fault is not None:
             self.on_fault(reason, text)

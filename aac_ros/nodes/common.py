@@ -731,11 +731,7 @@ def run_nodes(node_classes: Sequence[Callable[[], Node]], args: Sequence[str] | 
                                      for n in nodes))
         for node in nodes:
             executor.add_node(node)
-        if isinstance(executor, SingleThreadedExecutor):
-            executor.spin()
-        else:
-            while rclpy.ok():
-                executor.spin_once(timeout_sec=0.1)
+        spin_guarded(executor, prog)
     except UserError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         code = 2
@@ -771,6 +767,31 @@ def run_nodes(node_classes: Sequence[Callable[[], Node]], args: Sequence[str] | 
                 pass
         rclpy.try_shutdown()
     return code
+
+
+def spin_guarded(executor, prog: str) -> None:
+    """Spin until shutdown; an exception escaping a callback is logged, never ends the node.
+
+    The nodes handle their own inputs (the controller's safe state, the planner's
+    rejections); this is the net under them: a callback that raises anyway is reported at
+    ERROR (its first occurrence with the exception text, then every 100th, with the count)
+    and the executor goes on with the next event. Returns when the context shuts down.
+    """
+    from rclpy.logging import get_logger
+
+    failures: dict[str, int] = {}
+    while rclpy.ok():
+        try:
+            executor.spin_once(timeout_sec=0.1)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            return
+        except Exception as exc:  # noqa: BLE001 - the net under every callback
+            if not rclpy.ok():
+                return  # shutting down: see run_nodes
+            text = f"{type(exc).__name__}: {_one_line(exc)}"
+            count = failures[text] = failures.get(text, 0) + 1
+            if count == 1 or count % 100 == 0:
+                get_logger(prog).error(f"a callback failed ({count}x, the node goes on): {text}")
 
 
 def freeze_startup_objects() -> None:

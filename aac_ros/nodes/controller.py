@@ -2,31 +2,54 @@
 
 Per joint state (``/joint_states``, stamped t):
 
+0. **Trust** (:class:`aac_ros.core.safety.SafeController`, README "Safety"): the state must be
+   finite, inside the joint limits (± ``state_position_margin``) and below
+   ``state_velocity_factor`` × the URDF velocity limits, and its stamp must continue the
+   timeline (``0 < t − t_last ≤ max_stamp_gap``; the same stamp again — a re-published state —
+   at most ``max_repeated_stamps`` times in a row, answered with the same command). Otherwise:
+   **fault** — the plan is dropped, no command is sent for the sample, ``/diagnostics`` gets
+   an ERROR with the reason at once; the next trusted state ends the fault and is held.
+   A clock that restarts or jumps is accepted as the new timeline after
+   ``stamp_confirm_ticks`` states (a fault: plans dropped, the posture held).
 1. ``u = w1_k + w2_k x`` with ``k = round((t − start)/dt)`` and ``x = [θ, θ̄, θ̇]``
    (:class:`aac_ros.core.policy.PolicyTracker`; θ̄ is advanced exactly as the planner's ZOH
    model). A plan whose start has passed is entered at step k. Before a plan starts, after it
    ends, and with no plan at all the tracker *holds*: ``u_j = −K·[θ_j − ξ_j, θ̄_j, θ̇_j]`` with
-   the steady-state regulator (:func:`aac_ros.core.riccati.hold_gains`); ξ is the plan's final
-   target, or with no plan ever the first posture received.
-2. ``τ = clip(rnea(θ, θ̇, u), ±τ_max)`` — feedback linearisation, the paper's ``τ = M u − N``
-   (with ``torque_at_midstep``, default on, evaluated at the mid-step state of the ZOH model
-   ``(θ + h/2 θ̇ + h²/8 u, θ̇ + h/2 u)``), saturated at the URDF effort limits (:class:`aac_ros.core.model.TorqueMap`; saturated
-   (tick, joint) pairs are counted and reported on ``/diagnostics``).
+   the steady-state regulator (:func:`aac_ros.core.riccati.hold_gains`); ξ is the posture
+   when the new plan arrived (until it starts), the plan's final target (after it), or the
+   first posture received (no plan ever, or after a fault).
+2. ``τ = clip(rnea(θ, θ̇, u), ±effort_scale·τ_max)`` — feedback linearisation, the paper's
+   ``τ = M u − N`` (with ``torque_at_midstep``, default on, evaluated at the mid-step state of
+   the ZOH model ``(θ + h/2 θ̇ + h²/8 u, θ̇ + h/2 u)``), saturated at the URDF effort limits
+   (:class:`aac_ros.core.model.TorqueMap`; saturated (tick, joint) pairs are counted and
+   reported on ``/diagnostics``). A non-finite torque is never sent (fault
+   ``torque_not_finite``, the posture is held).
 3. Publish ``/effort_controller/commands`` (Float64MultiArray, joint order = ``joints``; its
    CDR bytes written in place and published raw, :class:`aac_ros.cdr.Float64ArrayEncoder`) with
    ``layout.data_offset`` = :func:`~aac_ros.nodes.common.stamp_key` of the state's stamp (the
    lockstep handshake of ``sim_arm``; ros2_control ignores it).
 
-A re-published state (same stamp as the last one) gets the same command again without
-re-evaluating the policy. Watchdog (steady clock): no joint state for ``state_timeout`` →
-``/diagnostics`` ``fault: no joint states`` and no commands; when states come back the
-controller resumes (holding, or tracking a plan still in progress). Per tick the compute time
-(callback entry to the command ready) and the callback time (to after the publish) are kept
-in ring buffers; medians and p99 go to ``/diagnostics`` (``compute_*_us``, ``callback_*_us``).
+Policies (``/aac/policy``, transient local) are parsed and checked in a worker thread (a long
+plan does not stall the 1 kHz loop; :func:`aac_ros.core.safety.check_policy`: joint count,
+``dt``, ``max_policy_horizon``, gains ≤ ``max_policy_gain``, feed-forward ≤
+``max_policy_feedforward``, targets inside the limits), and their start is checked against the
+newest trusted stamp (≤ ``max_policy_start_delay`` ahead, not already over). A rejected policy
+is reported (ERROR) and never replaces the active one. A cancel (T = 0) drops the plan.
+
+Watchdog (steady clock): no joint state for ``state_timeout`` → ``/diagnostics``
+``fault: no joint states``. Per tick the compute time (callback entry to the command ready)
+and the callback time (to after the publish) are kept in ring buffers; medians and p99 go to
+``/diagnostics`` (``compute_*_us``, ``callback_*_us``). No callback exception ends the node:
+one in the state callback is a fault (``internal_error``), one elsewhere is logged.
+
+Parameters that can change at run time: ``effort_scale``, ``state_timeout``. All others are
+read at start-up (``ros2 param set`` refuses them with the reason).
 """
 from __future__ import annotations
 
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from rclpy.node import Node
@@ -37,12 +60,23 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from aac_ros.cdr import Float64ArrayEncoder, JointStateDecoder
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import (ERROR, LATCHED_QOS, OK, STATE_PUB_QOS, STATE_QOS, WARN,
-                                  Diagnostics, JointStateView, OnDemandSimTime, declare,
+                                  ClockCheck, Diagnostics, JointStateView, OnDemandSimTime, declare,
                                   declare_cpu_affinity, declare_realtime_priority, load_model,
                                   non_negative, positive, run_node, stamp_key_ns, stamp_to_ns,
                                   steady_clock, topic_name)
 
 RING = 4096  # compute-time samples kept for the statistics
+FAULT_REPORT_PERIOD_NS = 200_000_000  # at most this often an immediate fault report (steady)
+
+
+def unit_fraction(v: float) -> str | None:
+    """Check: in (0, 1]."""
+    return None if 0.0 < v <= 1.0 else "must be in (0, 1]"
+
+
+def at_least_one(v: int) -> str | None:
+    """Check: ≥ 1."""
+    return None if v >= 1 else "must be >= 1"
 
 
 class Controller(Node):
@@ -56,9 +90,11 @@ class Controller(Node):
         urdf = declare(self, "urdf_path", "", "URDF of the arm ('' = config/human_arm.urdf)")
         joints = declare(self, "joints", [], "joint order of the commands ([] = URDF order)",
                          kind=list, item=str)
-        dt = declare(self, "dt", 1e-3, "nominal tick, s (integral-state updates)", check=positive)
+        dt = declare(self, "dt", 1e-3, "nominal tick, s (integral-state updates; a policy's "
+                     "step must equal it)", check=positive)
         self.state_timeout = declare(self, "state_timeout", 0.5, "watchdog: fault when no joint "
-                                     "state arrived for this long (wall), s", check=positive)
+                                     "state arrived for this long (wall), s", check=positive,
+                                     on_change=self._set_state_timeout)
         hp = declare(self, "hold_p_angle", 2.0e5, "holding regulator: angle weight",
                      check=positive)
         hi = declare(self, "hold_p_integral", 1.0e6, "holding regulator: integral weight",
@@ -73,8 +109,35 @@ class Controller(Node):
                           "of the ZOH model (q + dt/2 v + dt^2/8 u, v + dt/2 u) instead of the "
                           "measured one: the held torque then gives the mean acceleration u "
                           "to O(dt^2)")
-        effort_scale = declare(self, "effort_scale", 1.0, "fraction of the URDF effort limits "
-                               "used for saturation", check=positive)
+        effort_scale = declare(self, "effort_scale", 1.0, "fraction (0, 1] of the URDF effort "
+                               "limits the commands are saturated at", check=unit_fraction,
+                               on_change=self._set_effort_scale)
+        safety = dict(
+            position_margin=declare(self, "state_position_margin", 0.2, "a joint state further "
+                                    "than this outside the URDF position limits is not "
+                                    "trusted, rad", check=non_negative),
+            velocity_factor=declare(self, "state_velocity_factor", 10.0, "a joint state faster "
+                                    "than this times the URDF velocity limit is not trusted",
+                                    check=positive),
+            max_stamp_gap=declare(self, "max_stamp_gap", 0.5, "largest trusted step between "
+                                  "joint-state stamps, s", check=positive),
+            max_repeated_stamps=declare(self, "max_repeated_stamps", 10, "re-published states "
+                                        "(same stamp) answered in a row before the stamps "
+                                        "count as frozen", check=non_negative),
+            stamp_confirm_ticks=declare(self, "stamp_confirm_ticks", 3, "states in a row that "
+                                        "make a restarted or jumped clock the new timeline",
+                                        check=at_least_one),
+            max_policy_horizon=declare(self, "max_policy_horizon", 60.0, "longest accepted "
+                                       "policy, s", check=positive),
+            max_policy_start_delay=declare(self, "max_policy_start_delay", 15.0, "latest "
+                                           "accepted policy start after the newest state "
+                                           "stamp, s", check=non_negative),
+            max_policy_gain=declare(self, "max_policy_gain", 1e6, "bound of a policy's "
+                                    "feedback gains |w2|", check=positive),
+            max_policy_feedforward=declare(self, "max_policy_feedforward", 1e9, "bound of a "
+                                           "policy's feed-forward |w1|, rad/s^2",
+                                           check=positive),
+        )
         state_topic = declare(self, "joint_states_topic", "/joint_states", "subscribed state",
                               check=topic_name)
         cmd_topic = declare(self, "command_topic", "/effort_controller/commands",
@@ -89,6 +152,7 @@ class Controller(Node):
         from aac_ros.core.model import TorqueMap
         from aac_ros.core.policy import PolicyTracker
         from aac_ros.core.riccati import ReachWeights, hold_gains
+        from aac_ros.core.safety import SafeController, SafetyLimits
 
         t_warm = time.perf_counter()
         tick.warm_up()  # compile / load the per-tick kernels now, not on the first state
@@ -113,9 +177,10 @@ class Controller(Node):
             K = hold_gains(dt, weights)
         except ValueError as exc:
             raise UserError(f"{self.NODE_NAME}: holding regulator: {exc}") from None
+        limits = SafetyLimits.for_model(self.model, effort_scale, dt=dt, **safety)
         self.tracker = PolicyTracker(n, K, dt=dt, hold_integral_limit=hlim)
-        self.torque = TorqueMap(self.model, np.asarray(self.model.effort_limit) * effort_scale,
-                                midstep_dt=dt if midstep else 0.0)
+        self.torque = TorqueMap(self.model, limits.effort, midstep_dt=dt if midstep else 0.0)
+        self.safe = SafeController(self.tracker, self.torque, limits, on_fault=self._on_fault)
 
         # Preallocated per-tick state.
         # /joint_states are read from their CDR bytes (aac_ros.cdr), in URDF order; the
@@ -128,19 +193,19 @@ class Controller(Node):
         cmd.layout.dim = [MultiArrayDimension(label="joint", size=n, stride=n)]
         cmd.data = [0.0] * n
         self._cmd = Float64ArrayEncoder(cmd)
-        self._cmd_bytes = self._cmd.payload()
-        self._last_stamp_ns = -1
         self._compute_ns = np.zeros(RING, dtype=np.int64)   # state in -> command ready
         self._callback_ns = np.zeros(RING, dtype=np.int64)  # ... -> published
         self.ticks = 0
-        self.republished_states = 0
-        self.policies = 0
-        self.bad_policies = 0
-        self.last_policy_error = ""
+        self.unanswered = 0   # states that got no command (faults)
         self.plan_id = -1
-        self.fault = False
+        self.fault = False    # watchdog: no joint states
         self._ticks_at_check = 0
         self._silent_checks = 0
+        self._last_report_ns = 0
+        # policies are parsed and checked in a worker thread; the result is handed over here
+        self._parser = ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy_parser")
+        self._parsed_lock = threading.Lock()
+        self._parsed: list = []
 
         self._cmd_pub = self.create_publisher(Float64MultiArray, cmd_topic, STATE_PUB_QOS)
         self.create_subscription(Float64MultiArray, policy_topic, self._on_policy, LATCHED_QOS)
@@ -148,56 +213,124 @@ class Controller(Node):
         self.diag = Diagnostics(self, "aac_ros/controller")
         # the clock only stamps diagnostics: no callback per /clock message (sim time)
         self._sim_time = OnDemandSimTime(self)
+        self._clock_check = ClockCheck(self, self.diag)  # /clock vs use_sim_time: warn once
         steady = steady_clock()
         self._check_period = self.state_timeout / 4.0
-        self.create_timer(self._check_period, self._watchdog, clock=steady)
+        self._watchdog_timer = self.create_timer(self._check_period, self._watchdog, clock=steady)
         self.create_timer(1.0 / diag_rate, self._publish_diagnostics, clock=steady)
+        self.create_timer(0.05, self._take_parsed, clock=steady)  # also when no states flow
         self.get_logger().info(f"controlling {n} joints ({', '.join(joints)}); hold gains "
                                f"K = [{K[0]:.4g}, {K[1]:.4g}, {K[2]:.4g}]; kernels ready in "
                                f"{t_warm:.2f} s")
 
+    # ---- runtime parameters -------------------------------------------------------------------
+    def _set_effort_scale(self, scale: float) -> None:
+        self.torque.set_effort_limit(np.asarray(self.model.effort_limit, float) * scale)
+
+    def _set_state_timeout(self, timeout: float) -> None:
+        self.state_timeout = timeout
+        self._silent_checks = 0
+        if hasattr(self, "_watchdog_timer"):
+            self._watchdog_timer.cancel()
+            self.destroy_timer(self._watchdog_timer)
+            self._check_period = timeout / 4.0
+            self._watchdog_timer = self.create_timer(self._check_period, self._watchdog,
+                                                     clock=steady_clock())
+
     # ---- callbacks --------------------------------------------------------------------------
     def _on_policy(self, msg: Float64MultiArray) -> None:
-        from aac_ros.core.policy import Policy
+        future = self._parser.submit(self._parse, msg.data)
+        future.add_done_callback(self._parsed_done)
+
+    def _parse(self, data):
+        """Worker thread: parse and check the structure; returns the policy or the rejection."""
+        from aac_ros.core.safety import PolicyRejected
 
         try:
-            policy = Policy.from_array(np.asarray(msg.data))
-            self.tracker.set_policy(policy)
-        except ValueError as exc:
-            self.bad_policies += 1
-            self.last_policy_error = str(exc)
-            self.get_logger().error(f"rejected policy message: {exc}")
-            self._sim_time.update()
-            self.diag.publish(ERROR, f"bad policy: {exc}", {"bad_policies": self.bad_policies})
+            return self.safe.parse_policy(np.frombuffer(data, dtype=np.float64)
+                                          if isinstance(data, (bytes, bytearray, memoryview))
+                                          else np.asarray(data, dtype=np.float64))
+        except PolicyRejected as exc:
+            return exc
+        except Exception as exc:  # noqa: BLE001 - anything else is a malformed message too
+            return PolicyRejected("malformed", f"{type(exc).__name__}: {exc}")
+
+    def _parsed_done(self, future) -> None:
+        with self._parsed_lock:
+            self._parsed.append(future.result())
+
+    def _take_parsed(self) -> None:
+        """Hand parsed policies to the safety layer (executor thread); report rejections."""
+        if not self._parsed:
             return
-        self.policies += 1
-        self.plan_id = policy.plan_id
-        self.get_logger().info(f"plan {policy.plan_id}: {policy.steps} steps from "
-                               f"t = {policy.start_time:.3f} s")
+        with self._parsed_lock:
+            parsed, self._parsed = self._parsed, []
+        for policy in parsed:
+            problem = self.safe.offer_policy(policy)
+            if problem:
+                self._report_policy_rejected(problem)
+
+    def _report_policy_rejected(self, problem: str) -> None:
+        self.get_logger().error(f"rejected policy: {problem}")
+        self._sim_time.update()
+        self.diag.publish(ERROR, f"bad policy: {problem}",
+                          {"bad_policies": self.safe.rejected_policies, "reason": problem})
 
     def _on_state(self, data: bytes) -> None:
         t0 = time.perf_counter_ns()
-        dec = self._decoder
-        if not dec.decode(data) and not self._decode_slowly(data):
+        try:
+            dec = self._decoder
+            if not dec.decode(data) and not self._decode_slowly(data):
+                return
+            if self._parsed:
+                self._take_parsed()
+            t_ns = dec.stamp_ns
+            safe = self.safe
+            tau = safe.command(t_ns, self._q, self._v)
+            if safe.policy_error:
+                self._report_policy_rejected(safe.policy_error)
+            elif safe.activated is not None:
+                self._log_plan(safe.activated)
+            if tau is None:  # fault: nothing is sent for this state (reported by _on_fault)
+                self.unanswered += 1
+                return
+            cmd = self._cmd
+            np.take(tau, self._cmd_order, out=cmd.values)
+            cmd.set_data_offset(stamp_key_ns(t_ns))
+            payload = cmd.payload()
+            t1 = time.perf_counter_ns()
+            self._cmd_pub.publish(payload)
+        except Exception as exc:  # noqa: BLE001 - never a dead node: fault, nothing sent
+            if not self.context.ok():
+                return  # SIGINT/SIGTERM shut the context down during the publish
+            from aac_ros.core.safety import INTERNAL_ERROR
+
+            self.unanswered += 1
+            self.safe.fail(INTERNAL_ERROR, f"{type(exc).__name__}: {exc}")
             return
-        t_ns = dec.stamp_ns
-        if t_ns == self._last_stamp_ns:  # re-published state: same answer again
-            self.republished_states += 1
-            self._cmd_pub.publish(self._cmd_bytes)
-            return
-        u = self.tracker.acceleration(t_ns, self._q, self._v)
-        tau = self.torque(self._q, self._v, u)
-        cmd = self._cmd
-        np.take(tau, self._cmd_order, out=cmd.values)
-        cmd.set_data_offset(stamp_key_ns(t_ns))
-        self._cmd_bytes = cmd.payload()
-        t1 = time.perf_counter_ns()
-        self._cmd_pub.publish(self._cmd_bytes)
-        self._last_stamp_ns = t_ns
         slot = self.ticks % RING
         self._compute_ns[slot] = t1 - t0
         self._callback_ns[slot] = time.perf_counter_ns() - t0
         self.ticks += 1
+
+    def _log_plan(self, policy) -> None:
+        if policy.is_cancel:
+            self.get_logger().info(f"plan {policy.plan_id}: cancel; holding the posture")
+        else:
+            self.get_logger().info(f"plan {policy.plan_id}: {policy.steps} steps from "
+                                   f"t = {policy.start_time:.3f} s")
+
+    def _on_fault(self, reason: str, text: str) -> None:
+        """A fault began (1 kHz path: rate-limited log and immediate ERROR on /diagnostics)."""
+        now = time.monotonic_ns()
+        if now - self._last_report_ns < FAULT_REPORT_PERIOD_NS:
+            return  # counted; the periodic diagnostics show it
+        self._last_report_ns = now
+        if not self.context.ok():
+            return
+        self.get_logger().error(f"fault {reason}: {text}; plan dropped, no command for "
+                                "untrusted states, holding the next trusted posture")
+        self._publish_diagnostics()
 
     def _decode_slowly(self, data: bytes) -> bool:
         """The regular deserialiser, for what the CDR fast path refuses (e.g. big-endian)."""
@@ -220,8 +353,9 @@ class Controller(Node):
         return True
 
     def _watchdog(self) -> None:
-        if self.ticks != self._ticks_at_check:
-            self._ticks_at_check = self.ticks
+        received = self.ticks + self.unanswered
+        if received != self._ticks_at_check:
+            self._ticks_at_check = received
             self._silent_checks = 0
             if self.fault:
                 self.fault = False
@@ -230,7 +364,7 @@ class Controller(Node):
             return
         self._silent_checks += 1
         if (not self.fault and self._silent_checks * self._check_period >= self.state_timeout
-                and self.ticks > 0):
+                and received > 0):
             self.fault = True
             self.get_logger().warn(f"no joint states for {self.state_timeout:g} s")
             self._publish_diagnostics()
@@ -240,8 +374,8 @@ class Controller(Node):
         """Median and 99th percentile (µs, wall) per tick over the last ``RING`` ticks.
 
         Compute: callback entry (state message in hand) to the command ready — reading the
-        state, the policy law, the torque map. With ``publish=True``: to after the DDS publish
-        (serialisation and hand-over to the transport) instead.
+        state, the checks, the policy law, the torque map. With ``publish=True``: to after the
+        DDS publish (serialisation and hand-over to the transport) instead.
         """
         k = min(self.ticks, RING)
         if k == 0:
@@ -250,15 +384,23 @@ class Controller(Node):
         return float(np.median(samples)), float(np.percentile(samples, 99))
 
     def close(self) -> None:
-        """Destroy the on-demand ``/clock`` reader (called by ``run_node``)."""
+        """Stop the policy parser; destroy the on-demand ``/clock`` reader (``run_node``)."""
+        self._parser.shutdown(wait=False, cancel_futures=True)
         self._sim_time.destroy()
 
     def _publish_diagnostics(self) -> None:
         self._sim_time.update()
         med, p99 = self.compute_stats_us()
         cb_med, cb_p99 = self.compute_stats_us(publish=True)
+        safe = self.safe
+        policy = self.tracker.policy
+        if policy is not None:
+            self.plan_id = policy.plan_id
         if self.fault:
             level, message = ERROR, "fault: no joint states"
+        elif safe.fault:
+            level, message = ERROR, (f"fault: {safe.fault}: {safe.fault_text}; no command for "
+                                     "untrusted states")
         elif self.ticks == 0:
             level, message = WARN, "idle: waiting for joint states"
         else:
@@ -267,16 +409,22 @@ class Controller(Node):
             if self.torque.saturated_last:
                 level, message = WARN, f"{mode}; saturating {self.torque.saturated_last} joints"
         self.diag.publish(level, message, {
-            "state": "fault" if self.fault else self.tracker.mode, "plan_id": self.plan_id,
+            "state": "fault" if self.fault else safe.mode, "plan_id": self.plan_id,
             "step": self.tracker.step, "ticks": self.ticks,
+            "fault": "no_joint_states" if self.fault else safe.fault,
+            "last_fault": safe.last_fault, "last_fault_stamp_ns": safe.last_fault_stamp_ns,
+            "faults": safe.faults,
+            "unanswered_states": self.unanswered, "rejected_states": safe.rejected_states,
+            "republished_states": safe.repeated_states, "bad_states": self._state.bad,
             "saturation_count": self.torque.saturation_count,
             "saturated_last": self.torque.saturated_last,
+            "effort_scale": float(self.get_parameter("effort_scale").value),
             "compute_median_us": med, "compute_p99_us": p99,
             "callback_median_us": cb_med, "callback_p99_us": cb_p99,
             "realtime_priority": self.realtime_priority,
             "cpu_affinity": ",".join(map(str, self.cpu_affinity)) or "all",
-            "policies": self.policies, "bad_policies": self.bad_policies,
-            "republished_states": self.republished_states, "bad_states": self._state.bad,
+            "policies": safe.policies, "bad_policies": safe.rejected_policies,
+            "last_policy_error": safe.last_policy_error,
         })
 
 

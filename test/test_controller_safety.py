@@ -1,0 +1,426 @@
+"""The controller's safety contract over real DDS, tried as a hostile or faulty peer would.
+
+sim_arm, controller and planner run as separate processes (lockstep, paced); the test process
+is the peer: it publishes hostile policies on ``/aac/policy`` and odd joint states on
+``/joint_states`` (written as CDR bytes, so that NaN and inf get through), restarts the sim
+(the clock starts again at 0), pre-empts with a delayed goal and changes parameters at run
+time. After each, on every command the probe saw: finite and within the effort limits; the
+controller is alive and said ERROR with the reason; the arm stayed near the posture it held.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from ros_harness import Stack, current_position, goal_ack, is_rejection, model, wait_until_still
+
+MS = 1_000_000
+
+
+def _stamp_ns(probe) -> int:
+    with probe.lock:
+        return probe.js_stamp_ns
+
+
+def _target(m, frac: float, sign: float = 1.0) -> np.ndarray:
+    mid = 0.5 * (m.position_lower + m.position_upper)
+    return mid + sign * frac * 0.5 * (m.position_upper - m.position_lower)
+
+
+class Peer:
+    """Hostile publishers on the probe's node: raw ``/joint_states`` and ``/aac/policy``."""
+
+    def __init__(self, probe, m) -> None:
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64MultiArray
+
+        from aac_ros.cdr import JointStateEncoder
+        from aac_ros.nodes.common import LATCHED_QOS, STATE_QOS
+
+        self.node = probe.node
+        js = JointState()
+        js.name = list(m.joint_names)
+        js.position = js.velocity = js.effort = [0.0] * m.n
+        self._js = JointStateEncoder(js)
+        self.state_pub = self.node.create_publisher(JointState, "/joint_states", STATE_QOS)
+        self._Float64MultiArray = Float64MultiArray
+        self._latched = LATCHED_QOS
+        self.policy_pubs = []
+
+    def state(self, t_ns: int, q, v) -> None:
+        enc = self._js
+        enc.set_stamp_ns(t_ns)
+        enc.position[:] = q
+        enc.velocity[:] = v
+        self.state_pub.publish(enc.payload())
+
+    def policy(self, data: np.ndarray):
+        """Publish ``data`` as a policy (raw CDR: NaN/inf pass) from a new latched publisher."""
+        from rclpy.serialization import serialize_message
+
+        msg = self._Float64MultiArray()
+        msg.data = [0.0] * data.size
+        raw = bytearray(serialize_message(msg))
+        raw[len(raw) - 8 * data.size:] = np.asarray(data, "<f8").tobytes()
+        pub = self.node.create_publisher(self._Float64MultiArray, "/aac/policy", self._latched)
+        self.policy_pubs.append(pub)
+        deadline = time.monotonic() + 10
+        while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        pub.publish(bytes(raw))
+        return pub
+
+    def withdraw(self) -> None:
+        for pub in self.policy_pubs:
+            self.node.destroy_publisher(pub)
+        self.policy_pubs = []
+
+
+def controller_status(probe, pred, timeout=30.0, since=0.0):
+    return probe.wait_status(lambda s: s.name == "aac_ros/controller" and pred(s), timeout, since)
+
+
+def assert_invariant(probe, m, scale: float = 1.0) -> None:
+    with probe.lock:
+        peak = None if probe.cmd_abs_max is None else probe.cmd_abs_max.copy()
+    assert peak is not None, "no command seen"
+    assert np.all(np.isfinite(peak)), peak
+    assert np.all(peak <= scale * m.effort_limit + 1e-9), (peak, m.effort_limit)
+
+
+# ---- frozen stamps (a driver that freezes) -------------------------------------------------------
+# (first in this file: it must not share the ROS domain with the module's stack below)
+
+def _settled_count(probe, quiet: float = 1.0) -> int:
+    """The probe's command count once it stopped changing for ``quiet`` s (it may lag)."""
+    last, since = probe.cmd_count, time.monotonic()
+    while time.monotonic() - since < quiet:
+        time.sleep(0.05)
+        if probe.cmd_count != last:
+            last, since = probe.cmd_count, time.monotonic()
+    return last
+
+
+def test_frozen_stamps_stop_the_commands_until_time_moves_again(tmp_path):
+    """No sim: this process is the driver, publishing states at ~500 Hz whose stamp stops
+    changing (the real-time controller, wall clock)."""
+    s = Stack(tmp_path, mode="realtime", nodes=("controller",),
+              params={"controller": {"diagnostics_rate": 5.0}},
+              probe_kw={"commands": True, "joint_states": False, "policies": False})
+    try:
+        m = model()
+        peer = Peer(s.probe, m)
+        q = np.clip(np.zeros(m.n), m.position_lower, m.position_upper)
+        v = np.zeros(m.n)
+        t = 10**9
+        assert s.probe.wait_for(lambda: (peer.state(t, q, v), s.probe.cmd_count)[1] > 0, 60,
+                                poll=0.05), s.logs()
+        for k in range(1, 200):  # a live driver
+            peer.state(t + k * MS, q, v)
+            time.sleep(0.002)
+        assert s.probe.wait_for(lambda: s.probe.cmd_count >= 150, 20), s.probe.cmd_count
+        since = time.perf_counter()
+        frozen = t + 199 * MS
+        for _ in range(300):
+            peer.state(frozen, q, v)
+            time.sleep(0.002)
+        st = controller_status(s.probe, lambda x: x.values.get("fault") == "stamp_frozen"
+                               or "stamp_frozen" in x.values.get("last_fault", ""), since=since)
+        assert st is not None, s.logs()
+        n_frozen = _settled_count(s.probe)
+        for _ in range(100):
+            peer.state(frozen, q, v)
+            time.sleep(0.002)
+        assert _settled_count(s.probe) == n_frozen, "commands kept flowing on frozen stamps"
+        for k in range(1, 50):  # time moves again: commands again
+            peer.state(frozen + k * MS, q, v)
+            time.sleep(0.002)
+        assert s.probe.wait_for(lambda: s.probe.cmd_count > n_frozen + 20, 20)
+        assert_invariant(s.probe, m)
+    finally:
+        s.close()
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    # paced so that the probe (a Python subscriber of states and commands) keeps up with the
+    # loop: its stamps are the tests' clock
+    s = Stack(tmp_path_factory.mktemp("controller_safety"),
+              params={"sim_arm": {"lockstep_max_rate": 400.0},
+                      "controller": {"diagnostics_rate": 5.0}},
+              probe_kw={"commands": True, "policies": True})
+    try:
+        s.wait_running()
+        assert s.probe.wait_planner_ready(180), s.logs()
+        s.model = model()
+        s.peer = Peer(s.probe, s.model)
+        yield s
+    finally:
+        s.close()
+
+
+def _move(stack, goal_id: str, target, duration: float) -> int:
+    """Send a goal, wait for its acceptance; the plan's start (ns, sim time)."""
+    probe, m = stack.probe, stack.model
+    since = probe.send_goal(m.joint_names, [target], [duration], goal_id=goal_id)
+    ack = goal_ack(probe, goal_id, since=since)
+    assert ack is not None and not is_rejection(ack), (ack, stack.logs())
+    return int(ack.values["start_time_ns"])
+
+
+def _wait_stamp(stack, t_ns: int, timeout: float = 60.0) -> None:
+    """Wait until the probe has received the joint state stamped ``t_ns`` (it may lag the
+    sim: waits relative to its own last stamp could end before a plan even started)."""
+    assert stack.probe.wait_for(lambda: _stamp_ns(stack.probe) >= t_ns, timeout), stack.logs()
+
+
+def _held(stack):
+    """Wait until the arm is still; the posture."""
+    return wait_until_still(stack.probe, tol=1e-4)
+
+
+# ---- hostile policies ------------------------------------------------------------------------
+
+def _reach_policy(m, plan_id: int, start_ns: int) -> np.ndarray:
+    from aac_ros.core.policy import Policy
+    from aac_ros.core.riccati import ReachWeights, reach_problem, solve
+
+    target = _target(m, 0.2)
+    problem = reach_problem(target[None, :], np.array([0.5]), dt=1e-3, window=0.3,
+                            weights=ReachWeights())
+    return Policy.from_solution(solve(problem), problem.y[:, :, 0], target, plan_id,
+                                start_ns).to_array("full")
+
+
+HOSTILE = {
+    "absurd header (start 1e300 s, dt 5e-324)": ("start_time|dt|malformed",
+                                                 {2: 1e300, 4: 5e-324}),
+    "start an hour ahead": ("start_time", {2: "+3600"}),
+    "dt of 2 ms": ("dt", {4: 2e-3}),
+    "targets outside the limits": ("target_out_of_limits", {"xi": 5.0}),
+    "gains of 1e300": ("bounds", {"w2": 1e300}),
+    "NaN in the body": ("malformed", {"nan": True}),
+    "wrong joint count": ("malformed|joint_count", {5: 6.0}),
+}
+
+
+@pytest.mark.parametrize("case", list(HOSTILE))
+def test_hostile_policy_is_rejected_and_the_arm_keeps_holding(stack, case):
+    probe, m, peer = stack.probe, stack.model, stack.peer
+    q_before = _held(stack)
+    expect, edits = HOSTILE[case]
+    now = _stamp_ns(probe)
+    data = _reach_policy(m, 90_000 + len(peer.policy_pubs), now + 100 * MS)
+    n, H = m.n, 8 + m.n
+    C = 3 * n + 3
+    body = data[H:].reshape(-1, n, C)
+    for key, value in edits.items():
+        if key == "xi":
+            body[:, :, C - 2] += value
+        elif key == "w2":
+            body[:, :, 1:3 * n + 1] *= value
+        elif key == "nan":
+            body[5, 2, 3] = np.nan
+        elif value == "+3600":
+            data[2] += 3600
+        else:
+            data[key] = value
+    since = time.perf_counter()
+    peer.policy(data)
+    st = controller_status(probe, lambda s: "bad policy" in s.message, since=since)
+    assert st is not None and st.level == 2, stack.logs()
+    assert any(code in st.values.get("reason", "") for code in expect.split("|")), st
+    stack.wait_sim(0.5)
+    assert stack.alive("controller"), stack.logs()
+    q_after = current_position(probe)
+    assert np.abs(q_after - q_before).max() < 1e-3, "the arm moved on a rejected policy"
+    assert_invariant(probe, m)
+    peer.withdraw()
+
+
+def test_restarted_controller_survives_a_latched_hostile_policy(stack):
+    probe, m, peer = stack.probe, stack.model, stack.peer
+    q_before = _held(stack)
+    data = _reach_policy(m, 99_001, _stamp_ns(probe) + 100 * MS)
+    data[2], data[4] = 1e300, 5e-324
+    peer.policy(data)
+    stack.stop("controller")
+    since = time.perf_counter()
+    stack.start("controller")
+    st = controller_status(probe, lambda s: "bad policy" in s.message, timeout=60, since=since)
+    assert st is not None, stack.logs()
+    cmds = probe.cmd_count
+    stack.wait_sim(0.5, timeout=60)
+    assert stack.alive("controller") and probe.cmd_count > cmds, stack.logs()
+    assert np.abs(current_position(probe) - q_before).max() < 1e-2
+    assert_invariant(probe, m)
+    peer.withdraw()
+
+
+# ---- untrusted states ---------------------------------------------------------------------------
+
+def _odd_state(m, case: str, t_ns: int, q: np.ndarray):
+    v = np.zeros(m.n)
+    q = q.copy()
+    if case == "NaN position":
+        q[2] = np.nan
+        return t_ns, q, v, "state_not_finite"
+    if case == "inf velocity":
+        v[4] = np.inf
+        return t_ns, q, v, "state_not_finite"
+    if case == "position far outside the limits":
+        q[0] = m.position_upper[0] + 3.0
+        return t_ns, q, v, "state_out_of_range"
+    if case == "stamped an hour ahead":
+        return t_ns + 3600 * 10**9, q, v, "stamp_leap"
+    if case == "stamped in the past":
+        return max(0, t_ns - 10**9), q, v, "stamp_backwards"
+    raise AssertionError(case)
+
+
+STATES = ["NaN position", "inf velocity", "position far outside the limits",
+          "stamped an hour ahead", "stamped in the past"]
+
+
+@pytest.mark.parametrize("case", STATES)
+def test_untrusted_state_mid_move_faults_and_the_arm_holds(stack, case):
+    probe, m, peer = stack.probe, stack.model, stack.peer
+    q0 = _held(stack)
+    target = _target(m, 0.25, 1.0 if np.abs(q0 - _target(m, 0.25)).max() > 0.2 else -1.0)
+    with probe.lock:
+        probe.js_log = []
+    start = _move(stack, f"mid-{STATES.index(case)}", target, 2.0)
+    _wait_stamp(stack, start + 600 * MS)  # mid-flight
+    t_ns = _stamp_ns(probe)
+    q_mid = current_position(probe)
+    assert np.abs(q_mid - q0).max() > 0.02, "the arm did not move"
+    t_bad, q_bad, v_bad, reason = _odd_state(m, case, t_ns, q_mid)
+    since = time.perf_counter()
+    peer.state(t_bad, q_bad, v_bad)
+    st = controller_status(probe, lambda s: s.values.get("last_fault", "").startswith(reason),
+                           since=since)
+    assert st is not None and st.level == 2, f"no ERROR {reason}\n{stack.logs()}"
+    fault_ns = int(st.values["last_fault_stamp_ns"])
+    _wait_stamp(stack, start + 2500 * MS)  # the plan would have reached its target by now
+    q_end = wait_until_still(probe)
+    with probe.lock:
+        log, probe.js_log = list(probe.js_log), None
+    # where the arm was when the controller faulted (the newest trusted state then)
+    at_fault = [q for t, q in log if t == fault_ns and np.all(np.isfinite(q))]
+    assert at_fault, f"the probe has no state at the fault's stamp {fault_ns}"
+    q_fault = at_fault[0]
+    assert stack.alive("controller") and stack.alive("sim_arm"), stack.logs()
+    # the plan was dropped: the arm stopped (the hold brakes it from mid-flight speed) well
+    # short of the target the plan was heading for
+    remaining = np.abs(target - q_fault).max()
+    assert remaining > 0.1, "the fault came too late in the move to tell"
+    assert np.abs(q_end - q_fault).max() < 0.5 * remaining, (q_end, q_fault, target)
+    assert np.abs(q_end - target).max() > 0.05
+    assert_invariant(probe, m)
+    ok = controller_status(probe, lambda s: s.level == 0 and s.values.get("state") == "holding",
+                           since=time.perf_counter())
+    assert ok is not None, "the controller did not leave the safe state on good data"
+
+
+# ---- delayed pre-emption ------------------------------------------------------------------------
+
+def test_delayed_preemption_holds_the_current_posture_until_its_start(stack):
+    probe, m = stack.probe, stack.model
+    q0 = _held(stack)
+    a = _target(m, 0.3, 1.0 if np.abs(q0 - _target(m, 0.3)).max() > 0.2 else -1.0)
+    a_start = _move(stack, "pre-delay-A", a, 1.2)
+    _wait_stamp(stack, a_start + 450 * MS)
+    with probe.lock:
+        probe.js_log = []
+    b_start = _stamp_ns(probe) + 700 * MS
+    b = _target(m, 0.1)
+    since = probe.send_goal(m.joint_names, [b], [0.5], goal_id="pre-delay-B", start_ns=b_start)
+    ack = goal_ack(probe, "pre-delay-B", since=since)
+    assert ack is not None and not is_rejection(ack), ack
+    pols = probe.wait_for(lambda: [p for p in probe.policies if p.start_ns == b_start], 20)
+    assert pols, "no policy for B"
+    _wait_stamp(stack, b_start + 100 * MS)
+    with probe.lock:
+        log, probe.js_log = list(probe.js_log), None
+    # B's policy reached the controller within a few ms of the probe: from then on it holds
+    arrival = [t for t, _ in log if t >= b_start - 650 * MS]
+    q_arrival = dict(log)[arrival[0]] if arrival else None
+    assert q_arrival is not None
+    before_b = np.array([q for t, q in log if b_start - 100 * MS <= t <= b_start])
+    assert before_b.size, "no states before B's start"
+    # before B starts the arm holds near where it was when B arrived, not at A's target
+    assert np.abs(before_b - q_arrival).max() < 0.15, np.abs(before_b - q_arrival).max()
+    assert np.abs(before_b[-1] - a).max() > 0.1
+    q_end = wait_until_still(probe)
+    assert np.abs(q_end - b).max() < 5e-3
+    assert_invariant(probe, m)
+
+
+# ---- run-time parameters -------------------------------------------------------------------------
+
+def test_effort_scale_at_run_time_is_checked_and_takes_effect(stack):
+    from test_params_runtime import ParamClient
+
+    SCALE = 0.1
+    probe, m = stack.probe, stack.model
+    client = ParamClient()
+    try:
+        for bad in (-5.0, 0.0, 1.5, "strong"):
+            res = client.set_one("controller", "effort_scale", bad)
+            assert not res.successful and "effort_scale" in res.reason, (bad, res)
+        assert client.get("controller", "effort_scale") == [1.0]
+        res = client.set_one("controller", "use_sim_time", False)
+        assert not res.successful and "use_sim_time" in res.reason
+        res = client.set_one("controller", "max_stamp_gap", 9.0)  # read-only
+        assert not res.successful and res.reason
+        res = client.set_one("controller", "effort_scale", SCALE)
+        assert res.successful, res.reason
+        assert client.get("controller", "effort_scale") == [SCALE]
+        q0 = _held(stack)
+        with probe.lock:
+            probe.cmd_abs_max = None
+        far = max((_target(m, 0.5, sign) for sign in (1.0, -1.0)),
+                  key=lambda t: np.abs(t - q0).max())
+        start = _move(stack, "scaled-fast", far, 0.3)
+        _wait_stamp(stack, start + 500 * MS)
+        with probe.lock:
+            peak = probe.cmd_abs_max.copy()
+        assert np.all(peak <= SCALE * m.effort_limit + 1e-9), (peak, SCALE * m.effort_limit)
+        assert np.any(peak >= SCALE * m.effort_limit - 1e-9), "never saturated: test too weak"
+    finally:
+        client.set_one("controller", "effort_scale", 1.0)
+        client.close()
+    wait_until_still(probe)
+
+
+# ---- the clock restarts ---------------------------------------------------------------------------
+
+def test_sim_restart_drops_the_plan_and_no_old_plan_runs_again(stack):
+    """The sim restarts mid-move (its clock starts at 0 again): the controller drops the plan
+    and holds; a controller restarted with it never runs the plan of the earlier run."""
+    probe, m = stack.probe, stack.model
+    q0 = _held(stack)
+    target = _target(m, 0.35, 1.0 if np.abs(q0 - _target(m, 0.35)).max() > 0.2 else -1.0)
+    start = _move(stack, "before-restart", target, 1.5)
+    _wait_stamp(stack, start + 300 * MS)
+    stack.stop("sim_arm")
+    since = time.perf_counter()
+    stack.start("sim_arm")
+    st = controller_status(probe, lambda s: s.values.get("last_fault", "").split(":")[0] in (
+        "stamp_backwards", "clock_restarted"), timeout=60, since=since)
+    assert st is not None, stack.logs()
+    stack.wait_running()
+    q_new = current_position(probe)  # the restarted sim's initial posture
+    stack.wait_sim(2.0)
+    q = current_position(probe)
+    assert np.abs(q - q_new).max() < 1e-2, "the arm moved after the clock restarted"
+    # restart the controller too: it gets the planner's latched message again
+    stack.stop("controller")
+    stack.start("controller")
+    stack.wait_sim(2.5, timeout=90)  # beyond the old plan's start and end in the new timeline
+    assert np.abs(current_position(probe) - q_new).max() < 1e-2, \
+        "a restarted controller ran the plan of the earlier run"
+    assert stack.alive("controller") and stack.alive("sim_arm")
+    assert_invariant(probe, m)
