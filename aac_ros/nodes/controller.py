@@ -47,6 +47,7 @@ read at start-up (``ros2 param set`` refuses them with the reason).
 """
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -202,7 +203,10 @@ class Controller(Node):
         self._ticks_at_check = 0
         self._silent_checks = 0
         self._last_report_ns = 0
-        # policies are parsed and checked in a worker thread; the result is handed over here
+        # policies are parsed and checked in a worker thread; the result is handed over here.
+        # The worker holds the GIL while numpy copies; with the default 5 ms switch interval a
+        # tick could wait that long for it (4 ms measured with a 5 s plan; 0.2 ms at 0.1 ms)
+        sys.setswitchinterval(1e-4)
         self._parser = ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy_parser")
         self._parsed_lock = threading.Lock()
         self._parsed: list = []
