@@ -251,14 +251,20 @@ class _Recorder:
         self._idx: list[int] | None = None
         self._msg_names: list[str] | None = None
         self.error = ""  # set when a bag could only be read in part
+        self.foreign = 0  # joint states without this arm's joints (skipped)
 
     def __call__(self, msg) -> None:
         from aac_ros.nodes.common import stamp_to_ns
 
         if msg.name != self._msg_names:
             self._msg_names = list(msg.name)
-            self._idx = [self._msg_names.index(j) for j in self.names]
+            where = {j: i for i, j in enumerate(self._msg_names)}
+            self._idx = [where[j] for j in self.names] if all(j in where for j in self.names) \
+                else None
         idx = self._idx
+        if idx is None or len(msg.position) != len(self._msg_names):
+            self.foreign += 1  # not this arm's joint state (another publisher on the domain)
+            return
         self.t.append(stamp_to_ns(msg.header.stamp))
         self.q.append(tuple(msg.position[i] for i in idx))
         self.tau.append(tuple(msg.effort[i] for i in idx) if len(msg.effort) else
@@ -406,7 +412,9 @@ def _run_demo(stack: Stack, specs, ns, stop: _Stop, moves: list[tuple]) -> int:
     """Send the goals one after the other; append ``(goal_id, start_ns, times, target,
     window, dt)`` per accepted move to ``moves``. Returns the exit code."""
     import rclpy
+    from rclpy.executors import ExternalShutdownException
     from rclpy.parameter import Parameter
+    from rclpy.signals import SignalHandlerOptions
 
     from aac_ros.nodes.send_goal import GoalClient, target_resolver
     from aac_ros.nodes.common import load_model
@@ -418,7 +426,9 @@ def _run_demo(stack: Stack, specs, ns, stop: _Stop, moves: list[tuple]) -> int:
     planner_params = _read_params("planner")
     window = float(planner_params.get("task_window", 0.3))
     dt = float(planner_params.get("dt", 1e-3))
-    rclpy.init(args=[])
+    # No rclpy signal handlers: SIGINT/SIGTERM only set ``stop`` (_Stop), so the context is
+    # not shut down under a running spin (ExternalShutdownException) and the demo ends itself.
+    rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
     # Sim time: goal start times come from /clock.
     node = rclpy.create_node("aac_demo", parameter_overrides=[
         Parameter("use_sim_time", Parameter.Type.BOOL, True)])
@@ -448,6 +458,8 @@ def _run_demo(stack: Stack, specs, ns, stop: _Stop, moves: list[tuple]) -> int:
                 if ack is None or ack.accepted or ack.values.get("reason") != "start_in_past":
                     break
                 delay = max(2 * delay, 0.2)
+            if stop.requested:
+                return 130
             if ack is None:
                 print(f"aac-ros demo: no acknowledgement for {spec.goal_id}", file=sys.stderr)
                 return 1
@@ -477,6 +489,8 @@ def _run_demo(stack: Stack, specs, ns, stop: _Stop, moves: list[tuple]) -> int:
         if not caught_up:
             print("aac-ros demo: the recorder did not catch up in 20 s; the summary may lack "
                   "joint states (see the samples column)", file=sys.stderr)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 130  # stopped from outside (signal, or another owner of the context)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

@@ -26,6 +26,10 @@ from aac_ros.bench.loop import NodeProcess, Probe, Status, rss_kib, stop_all  # 
 
 PY = sys.executable
 
+#: A node log with any of these failed (Stack.close): a Python traceback, an exception an
+#: executor caught in a callback, a FATAL log line.
+BROKEN_LOG_MARKS = ("Traceback", "Exception in '", "[FATAL]")
+
 
 def have_node(exe: str) -> bool:
     """Whether ``aac_ros.nodes.<exe>`` exists (nodes are written in parallel)."""
@@ -130,9 +134,12 @@ class Stack:
             ["recorder"] if "recorder" in self.procs else [])
         stop_all(self.procs[n] for n in order)
         self.probe.close()
-        # "never a traceback": not at start, not while running, not while being stopped
-        broken = {p.label: p.stderr() for p in self.procs.values() if "Traceback" in p.stderr()}
-        assert not broken, "traceback in node log(s):\n" + "\n".join(
+        # "never a traceback": not at start, not while running, not while being stopped; nor
+        # an exception an executor caught in a callback ("Exception in 'subscriptions'
+        # callback", logged at FATAL)
+        broken = {p.label: p.stderr() for p in self.procs.values()
+                  if any(mark in p.stderr() for mark in BROKEN_LOG_MARKS)}
+        assert not broken, "traceback / callback exception / FATAL in node log(s):\n" + "\n".join(
             f"--- {label}:\n{text[-3000:]}" for label, text in broken.items())
 
     # -- waiting ---------------------------------------------------------------------------

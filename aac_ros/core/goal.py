@@ -26,7 +26,11 @@ REASONS = ("empty", "duplicate_joint", "unknown_joint", "missing_joint", "wrong_
            "start_too_late")
 
 #: The rejection codes of :func:`validate_state` (the state a goal would be planned from).
-STATE_REASONS = ("no_state", "state_not_finite")
+STATE_REASONS = ("no_state", "state_not_finite", "clock_mismatch")
+
+#: :func:`validate_clock`: a joint-state stamp further than this from the planner's clock, s
+#: (sim time from a lockstep ``/clock`` starts at 0, wall time is ~1.8e9 s: hours apart).
+CLOCK_MISMATCH_S = 3600.0
 
 
 class GoalRejected(UserError):
@@ -206,6 +210,43 @@ def validate_state(joint_names: Sequence[str], q: np.ndarray, v: np.ndarray) -> 
             name = joint_names[k] if k < len(joint_names) else f"#{k}"
             raise GoalRejected("state_not_finite", f"the newest joint state is not finite "
                                f"({what} of {name!r} is {float(values[k])}): cannot plan from it")
+
+
+def validate_clock(state_stamp: float, now: float, *, sim_time: bool,
+                   tolerance: float = CLOCK_MISMATCH_S) -> None:
+    """Check that the newest joint state and the planner's clock are on the same time base.
+
+    Parameters
+    ----------
+    state_stamp
+        ``header.stamp`` of the newest joint state, s.
+    now
+        The planner's ROS clock, s.
+    sim_time
+        Whether the planner runs with ``use_sim_time`` (for the advice in the message).
+    tolerance
+        Largest accepted difference, s (:data:`CLOCK_MISMATCH_S`).
+
+    Raises
+    ------
+    GoalRejected
+        ``clock_mismatch`` when they differ by more than ``tolerance``: one side runs on sim
+        time (a lockstep sim_arm's ``/clock``), the other on wall time, and a plan would start
+        decades away from the arm's time. The message names ``use_sim_time``.
+    """
+    gap = abs(now - state_stamp)
+    if math.isfinite(gap) and gap <= tolerance:
+        return
+    if sim_time:
+        advice = ("this planner has use_sim_time:=true: run the sim in lockstep mode (it "
+                  "publishes /clock), or the planner with use_sim_time:=false")
+    else:
+        advice = ("this planner runs on wall time (use_sim_time:=false): with a lockstep "
+                  "sim_arm (/clock) start the planner and the controller with "
+                  "use_sim_time:=true")
+    raise GoalRejected("clock_mismatch", f"clock mismatch: the newest joint state is stamped "
+                       f"{state_stamp:.3f} s but the planner's clock reads {now:.3f} s "
+                       f"({gap:.3g} s apart, more than {tolerance:g} s); {advice}")
 
 
 #: The extra rejection codes of a hand goal (:func:`hand_goal_posture`, the planner's frame check)

@@ -584,6 +584,103 @@ class OnDemandSimTime:
             self._reader = None
 
 
+def quiet_on_shutdown(node: Node, callback: Callable[..., Any]) -> Callable[..., Any]:
+    """``callback`` for a subscription or timer, quiet when the node is being shut down.
+
+    SIGINT/SIGTERM shut the context down at any moment, also in the middle of a callback:
+    its next ``publish`` then raises ``RCLError`` ("publisher's context is invalid"), which
+    the executor would log as ``[FATAL] Exception in 'subscriptions' callback``. The wrapper
+    returns quietly when that happens after shutdown; an exception while the context is
+    still valid is raised as before.
+    """
+    context = node.context
+
+    def wrapper(*args: Any) -> Any:
+        try:
+            return callback(*args)
+        except Exception:  # noqa: BLE001 - re-raised unless shutting down
+            if context.ok():
+                raise
+            return None
+
+    wrapper.__name__ = getattr(callback, "__name__", "callback")
+    wrapper.__doc__ = callback.__doc__
+    return wrapper
+
+
+class ClockCheck:
+    """Warns once when a node's time source does not match the graph's.
+
+    A lockstep ``sim_arm`` publishes ``/clock`` (sim time from 0); a node started without
+    ``use_sim_time:=true`` then runs on wall time (about 1.8e9 s) and everything it stamps or
+    schedules is decades off. Every ``period`` s (steady clock) this counts the publishers of
+    ``/clock`` (a graph query: no subscription, no callback per message) and, once per
+    condition, logs a WARN and publishes a WARN status ``<diag name>/time_source`` with
+    ``reason``:
+
+    * ``clock_without_sim_time`` — ``/clock`` is published but ``use_sim_time`` is false;
+    * ``sim_time_without_clock`` — ``use_sim_time`` is true and nothing has published
+      ``/clock`` for ``grace`` s since start-up.
+
+    Parameters
+    ----------
+    node
+        The node (its ``use_sim_time`` parameter, graph and logger).
+    diag
+        Its :class:`Diagnostics` (None: one is created, named ``aac_ros/<node name>``).
+    """
+
+    REASON_CLOCK = "clock_without_sim_time"
+    REASON_NO_CLOCK = "sim_time_without_clock"
+
+    def __init__(self, node: Node, diag: "Diagnostics | None" = None, *, period: float = 1.0,
+                 grace: float = 5.0) -> None:
+        self._node = node
+        self._diag = diag if diag is not None else Diagnostics(node, f"aac_ros/{node.get_name()}")
+        self._grace = float(grace)
+        self._steady = steady_clock()
+        self._start_ns = self._steady.now().nanoseconds
+        self.warned: dict[str, str] = {}  # reason -> text, once each
+        self._timer = node.create_timer(period, quiet_on_shutdown(node, self.check),
+                                        clock=self._steady)
+
+    @property
+    def sim_time(self) -> bool:
+        return bool(self._node.get_parameter("use_sim_time").value)
+
+    def problem(self) -> tuple[str, str] | None:
+        """``(reason, text)`` if the time source does not match the graph now, else None."""
+        publishers = self._node.count_publishers("/clock")
+        if not self.sim_time and publishers > 0:
+            return self.REASON_CLOCK, (
+                f"/clock is published ({publishers} publisher(s), e.g. a lockstep sim_arm) but "
+                "this node runs on wall time: start it with use_sim_time:=true (or run the sim "
+                "in realtime mode)")
+        waited = (self._steady.now().nanoseconds - self._start_ns) * 1e-9
+        if self.sim_time and publishers == 0 and waited >= self._grace:
+            return self.REASON_NO_CLOCK, (
+                f"use_sim_time is true but nothing has published /clock for {waited:.0f} s: "
+                "its clock stands at 0; start the sim in lockstep mode, or this node with "
+                "use_sim_time:=false")
+        return None
+
+    def check(self) -> None:
+        """Timer: warn (log + /diagnostics) the first time each mismatch is seen."""
+        found = self.problem()
+        if found is None or found[0] in self.warned:
+            return
+        reason, text = found
+        self.warned[reason] = text
+        self._node.get_logger().warning(text)
+        self._diag.publish(WARN, text, {"reason": reason, "use_sim_time": self.sim_time,
+                                        "clock_publishers": self._node.count_publishers("/clock")},
+                           suffix="time_source")
+
+    def destroy(self) -> None:
+        """Stop checking."""
+        self._node.destroy_timer(self._timer)
+
+
 def priority_range(v: Any) -> str | None:
     """Check: a SCHED_FIFO priority 1-99, or 0 for normal scheduling."""
     return None if 0 <= v <= 99 else "must be 0 (normal scheduling) or a priority 1-99"

@@ -12,7 +12,9 @@ For each goal:
    limits, increasing positive times, horizon ≤ ``max_horizon``, start not further in the past
    than ``start_tolerance`` nor more than ``max_start_delay`` after now), and the newest joint
    state it would be planned from (:func:`~aac_ros.core.goal.validate_state`: finite angles
-   and velocities); times are rounded to the step ``dt``;
+   and velocities; :func:`~aac_ros.core.goal.validate_clock`: its stamp within an hour of the
+   planner's clock, else ``clock_mismatch`` — sim time against wall time, see
+   ``use_sim_time``); times are rounded to the step ``dt``;
 2. solve the paper's reach problem backwards in time
    (:func:`aac_ros.core.riccati.reach_problem` + :func:`~aac_ros.core.riccati.solve`): minimise
    ``E Σ_k γ^k h [(x_k − y_k)' p_k (x_k − y_k) + u_k' q u_k]`` with
@@ -42,9 +44,15 @@ The delivery wait before replacing the latched policy/plan (:meth:`Planner._wait
 bounded by ``delivery_timeout``, and by ``FLOOD_DELIVERY_WAIT_S`` when the batch held more than
 one goal, so a goal is answered at most about two solves and two such waits after it arrived.
 Reason codes besides :data:`~aac_ros.core.goal.REASONS`: ``no_state``, ``state_not_finite``,
+``clock_mismatch``,
 ``solver`` (the solve failed), ``clock_restarted`` (see below) and ``internal_error`` (any
 unexpected exception while handling the goal, its one-line text as the message, logged at
 ERROR; the planner stays up).
+
+Time source: the planner and the controller warn once (log WARN and a WARN status
+``aac_ros/<node>/time_source``, :class:`~aac_ros.nodes.common.ClockCheck`) when ``/clock``
+is published but they run on wall time, or when they have ``use_sim_time`` and nothing has
+published ``/clock`` for 5 s.
 
 Clock restarts: the planner reads its ROS clock on every goal batch and diagnostics tick; when
 it went back (with ``use_sim_time``: the simulator restarted at 0), the latched ``/aac/policy``
@@ -87,10 +95,11 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from aac_ros.core.goal import Goal, GoalRejected, hand_goal_posture, validate_goal, validate_state
+from aac_ros.core.goal import (Goal, GoalRejected, hand_goal_posture, validate_clock, validate_goal,
+                              validate_state)
 from aac_ros.errors import UserError
-from aac_ros.nodes.common import (ERROR, GOAL_QOS, LATCHED_QOS, OK, STATE_QOS, WARN, Diagnostics,
-                                  JointStateView, LatestMessage, OnDemandSimTime, declare,
+from aac_ros.nodes.common import (ERROR, GOAL_QOS, LATCHED_QOS, OK, STATE_QOS, WARN, ClockCheck,
+                                  Diagnostics, JointStateView, LatestMessage, OnDemandSimTime, declare,
                                   load_model, non_negative, positive, run_node, set_attribute,
                                   set_stamp_ns, stamp_to_ns, steady_clock, topic_name)
 
@@ -219,6 +228,7 @@ class Planner(Node):
         # likewise /clock in sim time
         self._latest_state = LatestMessage(self, JointState, state_topic, STATE_QOS)
         self._sim_time = OnDemandSimTime(self)
+        self._clock_check = ClockCheck(self, self.diag)  # /clock vs use_sim_time: warn once
         self.create_subscription(JointTrajectory, goal_topic, self._on_goal, GOAL_QOS)
         self.point_goals = 0                     # hand goals received (their ids: point-<k>)
         self.root_frame = self.model.root_frame  # the frame hand goals are given in
@@ -301,7 +311,7 @@ class Planner(Node):
         """
         now_ns, went_back = self._check_clock()
         problem = ("clock_restarted", "the clock went back (simulation restarted?) while this "
-                   "goal was pending: send it again") if went_back else self._state_problem()
+                   "goal was pending: send it again") if went_back else self._state_problem(now_ns)
         statuses, chosen = [], None
         for i in range(len(batch) - 1, -1, -1):
             p = batch[i]
@@ -322,12 +332,14 @@ class Planner(Node):
         statuses.reverse()
         return statuses, chosen
 
-    def _state_problem(self) -> tuple[str, str] | None:
+    def _state_problem(self, now_ns: int) -> tuple[str, str] | None:
         """``(reason, text)`` if the newest joint state cannot be planned from, else None."""
         if not self._read_state():
             return "no_state", "no joint state received yet: cannot plan"
         try:
             validate_state(self.model.joint_names, self._state.q, self._state.v)
+            validate_clock(self._state.stamp_ns * 1e-9, now_ns * 1e-9,
+                           sim_time=bool(self.get_parameter("use_sim_time").value))
         except GoalRejected as exc:
             return exc.reason, str(exc)
         return None

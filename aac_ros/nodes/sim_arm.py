@@ -70,8 +70,8 @@ from aac_ros.cdr import ClockEncoder, Float64ArrayDecoder, JointStateEncoder
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import (ERROR, OK, STATE_PUB_QOS, STATE_QOS, WARN, Diagnostics, declare,
                                   declare_cpu_affinity, declare_realtime_priority, load_model,
-                                  non_negative, one_of, positive, run_node, set_attribute,
-                                  stamp_key_ns, steady_clock, topic_name)
+                                  non_negative, one_of, positive, quiet_on_shutdown, run_node,
+                                  set_attribute, stamp_key_ns, steady_clock, topic_name)
 
 
 LATENCY_RING = 4096  # realtime: state → command latencies kept for the statistics
@@ -181,7 +181,9 @@ class SimArm(Node):
         self._state_pub = self.create_publisher(JointState, state_topic, STATE_PUB_QOS)
         # commands are read from their CDR bytes (aac_ros.cdr; deserialiser as the fallback)
         self._cmd_decoder = Float64ArrayDecoder(n)
-        self._cmd_sub = self.create_subscription(Float64MultiArray, cmd_topic, self._on_command,
+        # (SIGINT/SIGTERM can end the context mid-callback: quiet_on_shutdown)
+        self._cmd_sub = self.create_subscription(Float64MultiArray, cmd_topic,
+                                                 quiet_on_shutdown(self, self._on_command),
                                                  STATE_QOS, raw=True)
         self.diag = Diagnostics(self, "aac_ros/sim_arm")
         self._steady = steady_clock()
@@ -193,7 +195,8 @@ class SimArm(Node):
                                 "this node is the /clock source")
             # deep writer history like /joint_states: a stalled recorder can still catch up
             self._clock_pub = self.create_publisher(Clock, "/clock", STATE_PUB_QOS)
-            self._timer = self.create_timer(self.lockstep_timeout, self._lockstep_watchdog,
+            self._timer = self.create_timer(self.lockstep_timeout,
+                                            quiet_on_shutdown(self, self._lockstep_watchdog),
                                             clock=self._steady)
             self._publish_state()
         else:
@@ -206,7 +209,8 @@ class SimArm(Node):
             self._timer = _FixedRateLoop(self._realtime_tick, int(round(self.dt * 1e9)),
                                          self.context)
             self._timer.start()
-        self._diag_timer = self.create_timer(1.0 / diag_rate, self._publish_diagnostics,
+        self._diag_timer = self.create_timer(1.0 / diag_rate,
+                                             quiet_on_shutdown(self, self._publish_diagnostics),
                                              clock=self._steady)
         self.get_logger().info(
             f"{self.mode} simulation of {n} joints ({', '.join(self.model.joint_names)}), "
