@@ -2,12 +2,15 @@
 
 :func:`repair` reads the MCAP file front to back with the mcap library's streaming reader
 (``StreamReader``, which needs no summary), keeps every record up to the first damaged or
-missing byte (a chunk is kept only if it is complete and its CRC matches), and then
+missing byte (a chunk is kept only if it is complete and its CRC matches). A file with a
+summary also has its summary and chunk indexes checked against the data
+(:func:`aac_ros.bag.check.check_index`); if they disagree it is rebuilt from the data like a
+truncated one, and the report says what was wrong. Then it
 
 * rewrites a valid MCAP file with the recovered schemas, channels and messages (into a
   temporary file next to it, then an atomic ``os.replace``), unless the file was already
   intact or ``rewrite=False``;
-* rewrites ``metadata.yaml`` with the true per-topic counts and time range. Topics listed in
+* rewrites ``metadata.yaml`` (when it differs) with the true per-topic counts and time range. Topics listed in
   the old ``metadata.yaml`` but with no recovered channel are kept with count 0; its
   ``custom_data`` is kept.
 
@@ -22,11 +25,12 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from mcap.records import Channel, Chunk, Footer, Header, Message, Schema
+from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from aac_ros.bag import schema as schema_mod
+from aac_ros.bag.check import check_index
 from aac_ros.bag.reader import DECODE_ERRORS, MAGIC, check_mcap_ends, find_mcap, parse_metadata
 from aac_ros.bag.writer import (LIBRARY, METADATA_FILE, PROFILE, RESERVE_FILE, TopicInfo,
                                 metadata_dict, write_metadata)
@@ -46,13 +50,22 @@ class RepairReport:
     start_ns: int = 0
     end_ns: int = 0
     problem: str = ""                 # why reading stopped early ('' if intact)
+    index_problem: str = ""           # summary/chunk index disagreeing with the data
+    metadata_rewritten: bool = True   # metadata.yaml was wrong (or missing) and was rewritten
 
     def summary(self) -> str:
         """One line for the CLI."""
-        state = "intact" if self.intact else f"damaged ({self.problem})"
+        if self.intact:
+            state = "intact"
+        elif self.index_problem and not self.problem:
+            state = (f"rebuilt: {self.index_problem}" if self.rewritten
+                     else f"summary wrong ({self.index_problem})")
+        else:
+            state = f"damaged ({self.problem})"
         action = "MCAP rewritten, " if self.rewritten else ""
         topics = ", ".join(f"{t}: {n}" for t, n in sorted(self.per_topic.items()))
-        return (f"{self.path}: {state}; {action}metadata.yaml rewritten; "
+        meta = "metadata.yaml rewritten" if self.metadata_rewritten else "metadata.yaml correct"
+        return (f"{self.path}: {state}; {action}{meta}; "
                 f"{self.message_count} messages recovered ({topics or 'no topics'})")
 
 
@@ -64,6 +77,8 @@ class _Scan:
     intact: bool = False
     indexed: bool = False
     problem: str = ""
+    problem_at: int = 0               # byte offset where reading stopped early
+    data_end: int = 0                 # byte offset past the DataEnd record (0: not reached)
 
 
 def _records(path: Path, scan: _Scan) -> Iterator[Any]:
@@ -82,6 +97,7 @@ def _records(path: Path, scan: _Scan) -> Iterator[Any]:
                 return
             except DECODE_ERRORS:
                 scan.problem = f"truncated or unreadable record near byte {f.tell()}"
+                scan.problem_at = f.tell()
                 return
             if isinstance(record, Chunk):
                 if record.compression == "" and len(record.data) != record.uncompressed_size:
@@ -99,6 +115,8 @@ def _records(path: Path, scan: _Scan) -> Iterator[Any]:
                 scan.intact = True
                 yield record
                 return
+            elif isinstance(record, DataEnd):
+                scan.data_end = f.tell()
             else:
                 yield from _track(record, scan)
 
@@ -218,6 +236,13 @@ def repair(path: str | os.PathLike, rewrite: bool = True) -> RepairReport:
     scan, counts = _copy(mcap_path, report, None if footer_ok or not rewrite else mcap_path)
     report.intact = footer_ok and scan.intact and scan.indexed
     report.problem = scan.problem or ("" if report.intact else "no MCAP footer/summary")
+    if footer_ok and scan.indexed or footer_ok and scan.problem_at >= scan.data_end > 0:
+        # the summary is there: it must agree with the data (readers trust it)
+        report.index_problem = check_index(mcap_path)
+        if report.index_problem:
+            report.intact = False
+            if scan.problem_at >= scan.data_end > 0:
+                report.problem = ""  # only the summary was unreadable: rebuilt from the data
     if rewrite and not report.intact and not report.rewritten:
         # the footer looked fine but the data section is damaged: copy what is readable
         report.message_count = 0
@@ -250,9 +275,18 @@ def repair(path: str | os.PathLike, rewrite: bool = True) -> RepairReport:
     (bag_dir / RESERVE_FILE).unlink(missing_ok=True)  # left by a killed recorder
     report.per_topic = {t.name: t.message_count for t in topics.values()}
     custom = (old_info or {}).get("custom_data") or {}
-    write_metadata(bag_dir, metadata_dict(
+    content = metadata_dict(
         mcap_path.name, list(topics.values()), report.message_count, report.start_ns,
-        report.end_ns, custom_data={str(k): str(v) for k, v in dict(custom).items()}))
+        report.end_ns, custom_data={str(k): str(v) for k, v in dict(custom).items()})
+    meta = bag_dir / METADATA_FILE
+    try:
+        same = meta.read_text(encoding="utf-8") == yaml.safe_dump(
+            dict(content), sort_keys=False, default_flow_style=False)
+    except (OSError, UnicodeDecodeError):
+        same = False
+    if not same:
+        write_metadata(bag_dir, content)
+    report.metadata_rewritten = not same
     return report
 
 
