@@ -53,10 +53,10 @@ def recorded_reach(tmp_path_factory):
             return any(i.node_name == who for i in node.get_subscriptions_info_by_topic(topic))
 
         # the recorder subscribes when its graph poll sees a topic; the planner needs a state
-        # (its on-demand reader is the helper node "planner_latest_joint_states", LatestMessage)
+        # (its on-demand reader is the helper node "_planner_latest_joint_states", LatestMessage)
         assert client.wait_until(lambda: subscribed("/joint_states", "recorder")
                                  and subscribed("/effort_controller/commands", "recorder")
-                                 and subscribed("/joint_states", "planner_latest_joint_states"), 60.0)
+                                 and subscribed("/joint_states", "_planner_latest_joint_states"), 60.0)
         client.spin_for(0.5)
         target = np.array([0.6, 0.4, 0.0, 1.0, 0.0, 0.2, 0.0])
         start_ns = node.get_clock().now().nanoseconds + 300_000_000

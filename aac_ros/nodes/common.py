@@ -504,7 +504,8 @@ class LatestMessage:
     ----------
     node
         The owning node (its context and name; the helper node is
-        ``<name>_latest_<topic>``, e.g. ``planner_latest_joint_states``).
+        ``_<name>_latest_<topic>``, e.g. ``_planner_latest_joint_states``: hidden, as ROS hides
+        names starting with an underscore from ``ros2 node list``).
     msg_type, topic
         As for ``create_subscription``.
     qos
@@ -515,7 +516,7 @@ class LatestMessage:
         # one helper node per reader, named after the topic (node names must be unique)
         suffix = "".join(c if c.isalnum() else "_" for c in topic.strip("/"))
         self._node = rclpy.create_node(
-            f"{node.get_name()}_latest_{suffix}", namespace=node.get_namespace(),
+            f"_{node.get_name()}_latest_{suffix}", namespace=node.get_namespace(),
             context=node.context, start_parameter_services=False, enable_rosout=False)
         profile = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                              reliability=qos.reliability, durability=qos.durability)
