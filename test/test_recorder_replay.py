@@ -62,6 +62,14 @@ PUBLISHER = textwrap.dedent('''
         if time.monotonic() > deadline:
             sys.exit(3)
         time.sleep(0.02)
+    if sim_clock:  # pre-roll at 999 s until the test saw the recorder's clock on it ("go")
+        import select
+        tick.clock.sec = 999
+        while not select.select([sys.stdin], [], [], 0.02)[0]:
+            clock.publish(tick)
+            if time.monotonic() > deadline:
+                sys.exit(3)
+        sys.stdin.readline()
     late, n_late, sent = None, 0, 0
     for i in range(n):
         if sim_clock:
@@ -156,22 +164,69 @@ def _recorder_cmd(python: str, bag: Path, *params: str) -> list[str]:
     return cmd
 
 
+def _wait_recorded(want: dict[str, int], timeout: float = 90.0, min_stamp_ns: int = 0) -> None:
+    """Wait (bounded) until the recorder's ``/diagnostics`` report at least ``want`` messages
+    per topic (on a loaded machine it may still be working through its queues when the
+    publisher is done) and carry a stamp (its ROS clock) of at least ``min_stamp_ns``."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("test_wait_recorded", context=ctx)
+    seen: dict[str, int] = {}
+    stamp = [0]
+
+    def on_diag(msg: DiagnosticArray) -> None:
+        if any(st.name.startswith("recorder") for st in msg.status):
+            stamp[0] = max(stamp[0], msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+        for st in msg.status:
+            for kv in st.values:
+                if kv.key.startswith("count "):
+                    seen[kv.key[len("count "):]] = int(kv.value)
+
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 50)
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(node)
+    end = time.monotonic() + timeout
+    try:
+        while not all(seen.get(t, 0) >= n for t, n in want.items()) or stamp[0] < min_stamp_ns:
+            assert time.monotonic() < end, \
+                f"recorder counts {seen}, stamp {stamp[0]}; expected {want}, {min_stamp_ns}"
+            executor.spin_once(timeout_sec=0.1)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
 def _record(tmp: Path, env: dict[str, str], python: str, bag: Path, n: int, period: float,
-            stop: signal.Signals, *params: str,
-            sim_clock: bool = False) -> tuple[dict, subprocess.CompletedProcess]:
-    """Run publisher + recorder; end the recorder with ``stop``; return publisher summary."""
+            stop: signal.Signals, *params: str, sim_clock: bool = False,
+            wait_counts: bool = False) -> tuple[dict, subprocess.CompletedProcess]:
+    """Run publisher + recorder; end the recorder with ``stop``; return publisher summary.
+
+    ``wait_counts``: stop the recorder only once its diagnostics count every published
+    joint state and late-topic message (instead of after a short pause)."""
     script = tmp / "publisher.py"
     script.write_text(PUBLISHER)
     pub = _start([python, str(script), str(n), str(period), "clock" if sim_clock else "-"],
-                 env)
+                 env, stdin=subprocess.PIPE if sim_clock else None)
     rec = None
     try:
         _wait_line(pub, "ready")
         time.sleep(0.5)  # the latched message is out before the recorder starts
         rec = _start(_recorder_cmd(python, bag, *params), env)
+        if sim_clock:  # the recorder's ROS clock has the pre-roll /clock: start publishing
+            _wait_recorded({}, min_stamp_ns=999 * 10**9)
+            pub.stdin.write("go\n")
+            pub.stdin.flush()
         out, err = pub.communicate(timeout=120)
         assert pub.returncode == 0, err
         summary = json.loads(out.strip().splitlines()[-1])
+        if wait_counts:
+            _wait_recorded({"/joint_states": summary["joint_states"],
+                            "/late_topic": summary["late"]})
         time.sleep(0.7)   # a few more diagnostics
         rec.send_signal(stop)
         r_out, r_err = rec.communicate(timeout=30)
@@ -286,18 +341,21 @@ def test_recorder_sim_time_log_times(tmp_path: Path, ros_env: dict[str, str],
     n = 100
     summary, rec = _record(tmp_path, ros_env, python, bag, n, 0.004, signal.SIGINT,
                            "use_sim_time:=true", "topics:=['/(joint|late)_.*', '/clock', '/effort_.*']",
-                           sim_clock=True)
+                           sim_clock=True, wait_counts=True)
     assert rec.returncode == 0, rec.stderr
     with Reader(bag) as reader:  # topic selection by regular expression
         assert {c.topic for c in reader.connections} == {
             "/joint_states", "/late_topic", "/clock", "/effort_controller/commands"}
     js = list(read_messages(bag, topics=["/joint_states"]))
     assert len(js) == summary["joint_states"] == n
-    log = [m.log_time_ns for m in js]
-    sim = [t for t in log if t >= 1000 * 10**9]
-    assert len(sim) >= n - 2  # only the very first ones may precede the first /clock (0)
-    assert max(log) <= 1000 * 10**9 + 1_000_000 * (n - 1)
-    assert sim == sorted(sim) and sim[-1] - sim[0] >= 1_000_000 * (n // 2)
+    # every log time is a /clock value the publisher sent: the 999 s pre-roll (the recorder's
+    # clock had it before the first joint state was sent) or 1000 s + k ms; never wall time,
+    # never 0; in recording order they never go back, and the clock did advance into the run
+    clocks = {999 * 10**9} | {1000 * 10**9 + 1_000_000 * k for k in range(n)}
+    log = [m.log_time_ns for m in sorted(js, key=lambda m: m.sequence)]
+    assert set(log) <= clocks, sorted(set(log) - clocks)[:5]
+    assert log == sorted(log)
+    assert max(log) >= 1000 * 10**9
 
 
 def test_replay_byte_identical_and_rate(recording, tmp_path: Path, ros_env: dict[str, str],
