@@ -119,7 +119,7 @@ def test_urdf_missing_file(tmp_path, ros_env):
     ("controller", "realtime_priority", "high"),
     pytest.param("controller", "state_timeout", "soon", marks=pytest.mark.skipif(
         not have_node("controller"), reason="controller not written yet")),
-    # rclpy's own use_sim_time (declared inside Node.__init__): docs/requests/reliability.md R3
+    # rclpy's own use_sim_time (declared inside Node.__init__): a one-line error, no traceback
     pytest.param("controller", "use_sim_time", "perhaps", marks=pytest.mark.skipif(
         not have_node("controller"), reason="controller not written yet")),
 ])
@@ -434,9 +434,41 @@ def test_bad_goal_rejected_and_arm_holds(goal_stack, case):
     assert np.abs(q_after - stack.target).max() < 5e-3  # ... the previous target
 
 
+def _set_sim_rate(probe, rate: float) -> None:
+    """Set sim_arm's ``lockstep_max_rate`` at run time (its parameter service)."""
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+
+    client = probe.node.create_client(SetParameters, "/sim_arm/set_parameters")
+    try:
+        assert client.wait_for_service(timeout_sec=60.0), "no /sim_arm/set_parameters"
+        future = client.call_async(SetParameters.Request(
+            parameters=[Parameter("lockstep_max_rate", value=rate).to_parameter_msg()]))
+        assert probe.wait_for(future.done, 30), "sim_arm did not answer set_parameters"
+        assert all(r.successful for r in future.result().results), future.result()
+    finally:
+        probe.node.destroy_client(client)
+
+
+def _wait_stamp(probe, stamp_ns: int, timeout: float = 60.0) -> None:
+    """Wait until the probe has received the joint state stamped ``stamp_ns`` (or later)."""
+    assert probe.wait_for(lambda: probe.stamp_ns() >= stamp_ns, timeout), \
+        f"the probe's joint states did not reach {stamp_ns} ns (at {probe.stamp_ns()})"
+
+
 @needs_stack
 def test_goal_while_running_preempts_from_current_state(goal_stack):
     stack, probe, m = goal_stack, goal_stack.probe, goal_stack.model
+    # paced so that the probe (a Python subscriber in this busy process) keeps up and has
+    # every state; times below are stamps relative to the plans' own start (planner's ack)
+    _set_sim_rate(probe, 400.0)
+    try:
+        _preempt_from_current_state(stack, probe, m)
+    finally:
+        _set_sim_rate(probe, 1000.0)
+
+
+def _preempt_from_current_state(stack, probe, m) -> None:
     a_target = _valid_target(m, 0.35, -1.0)
     b_target = _valid_target(m, 0.15, 1.0)
     q_start = current_position(probe)
@@ -445,7 +477,8 @@ def test_goal_while_running_preempts_from_current_state(goal_stack):
     since = probe.send_goal(m.joint_names, [a_target], [1.5], goal_id="pre-A")
     ack_a = goal_ack(probe, "pre-A", since=since)
     assert ack_a is not None and not is_rejection(ack_a), ack_a
-    stack.wait_sim(0.6)  # mid-flight of A
+    start_a = int(ack_a.values["start_time_ns"])
+    _wait_stamp(probe, start_a + 600_000_000)  # mid-flight of A (1.5 s)
     q_mid = current_position(probe)
     assert np.abs(q_mid - q_start).max() > 0.05, "A did not start moving"
     since_b = probe.send_goal(m.joint_names, [b_target], [0.8], goal_id="pre-B")
@@ -463,6 +496,9 @@ def test_goal_while_running_preempts_from_current_state(goal_stack):
     names, first = plans[0][2], plans[0][3]
     first = first[[names.index(j) for j in m.joint_names]]
     # where the arm was at B's plan start (the state the planner had when B arrived)
+    start_b = int(ack_b.values["start_time_ns"])
+    assert start_b == pols[0].start_ns, (start_b, pols[0].start_ns)
+    _wait_stamp(probe, start_b + 10_000_000)
     with probe.lock:
         log = list(probe.js_log)
         probe.js_log = None
@@ -476,7 +512,7 @@ def test_goal_while_running_preempts_from_current_state(goal_stack):
     assert np.abs(first - at_start).max() < 0.03  # starts from the current state ...
     assert np.abs(first - q_start).max() > 0.05   # ... not where A started
     # ... and B wins: the arm ends at B's target, not A's
-    stack.wait_sim(1.6)
+    _wait_stamp(probe, start_b + 800_000_000 + 100_000_000)  # B's flight (0.8 s) is over
     q_end = wait_until_still(probe)
     assert np.abs(q_end - b_target).max() < 5e-3
     assert np.abs(q_end - a_target).max() > 0.1
