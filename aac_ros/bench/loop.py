@@ -26,6 +26,14 @@ Phases (progress on stderr, JSON on stdout and in ``--json FILE``):
    1 kHz topics in this phase: a probe doing so (2000 Python callbacks a second) took CPU
    from the loop it measured on this 2-CPU machine; the probe reads ``/diagnostics`` only.
 
+**The rclpy floor** — the lockstep and real-time runs are repeated with the same stack and
+scheduling but :mod:`aac_ros.bench.relay` in the controller's place: a minimal rclpy node
+that answers each ``/joint_states`` with a zero command carrying the state's stamp key, and
+nothing else. ``relay_lockstep_steps_per_s``, ``relay_realtime_on_time_fraction``,
+``relay_realtime_latency_median_s`` / ``_p99_s`` are its figures and ``*_vs_relay`` the
+controller's over the relay's (``lockstep_steps_per_s_vs_relay`` 1.0 = the controller costs
+the loop nothing beyond rclpy; ``realtime_latency_*_vs_relay`` > 1 = slower than the floor).
+
 ``machine_scheduling_stalls``: before the real-time runs, a 3 s busy loop counts the gaps
 > 1 ms in which this process did not run at all (other work, or the hypervisor taking the
 vCPU away): a bound on how punctual any 1 kHz loop can be on this machine. With pinning,
@@ -117,17 +125,22 @@ class NodeProcess:
         Extra arguments after ``--ros-args`` (e.g. ``["--params-file", f]``).
     label
         Name of the log files (default ``exe``).
+    module
+        Run ``python -m MODULE`` instead of ``python -m aac_ros.cli run EXE`` (the bench's
+        own nodes, e.g. ``aac_ros.bench.relay``).
     """
 
     def __init__(self, exe: str, params: Mapping[str, Any] | None = None, *,
                  log_dir: str | os.PathLike | None = None, env: Mapping[str, str] | None = None,
                  ros_args: Sequence[str] = (), label: str | None = None,
-                 python: str = sys.executable, args: Sequence[str] = ()) -> None:
+                 python: str = sys.executable, args: Sequence[str] = (),
+                 module: str | None = None) -> None:
         self.exe = exe
         self.label = label or exe
         self.log_dir = Path(log_dir or tempfile.mkdtemp(prefix="aac_ros_procs_"))
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        cmd = [python, "-m", "aac_ros.cli", "run", exe, *args]
+        cmd = ([python, "-m", module, *args] if module
+               else [python, "-m", "aac_ros.cli", "run", exe, *args])
         ros = list(ros_args)
         for k, v in (params or {}).items():
             ros += ["-p", f"{k}:={_param_text(v)}"]
@@ -709,7 +722,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "lockstep_steps_per_s": "sim_arm /diagnostics 'ticks' over wall time",
         "realtime_on_time_fraction": "sim_arm /diagnostics: answered_within_dt / ticks",
         "realtime_latency": "sim_arm /diagnostics: state publish -> matching command received",
-        "plan_latency": "probe: goal publish -> /aac/policy receipt"}
+        "plan_latency": "probe: goal publish -> /aac/policy receipt",
+        "relay_*": "the same runs with aac_ros.bench.relay (zero command per state, stamp key "
+                   "copied, nothing else) in the controller's place; *_vs_relay = controller / "
+                   "relay"}
 
     # ---- phase 1 + 2: lockstep -----------------------------------------------------------
     progress(f"bench loop: lockstep stack (sim_arm + controller + recorder + planner), logs {log_dir}")
@@ -784,6 +800,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         tuned = _lockstep_tuned_phase(args, log_dir, env, pin)
         result.update(tuned)
 
+    # ---- phase 1c: the rclpy floor: the relay in the controller's place ---------------------
+    # the same stack and scheduling as the top-level lockstep_* keys
+    relay = _lockstep_tuned_phase(args, log_dir, env, pin if args.realtime_priority else None,
+                                  loop="relay", prio=args.realtime_priority)
+    result["relay_lockstep_steps_per_s"] = relay["lockstep_steps_per_s"]
+    result["lockstep_steps_per_s_vs_relay"] = _ratio(result["lockstep_steps_per_s"],
+                                                     relay["lockstep_steps_per_s"])
+
     # ---- phase 3: real time --------------------------------------------------------------
     if args.realtime_seconds > 0:
         from aac_ros.bench.common import scheduling_stalls
@@ -811,6 +835,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             else:
                 result["realtime_baseline_normal_scheduling"] = {
                     k: v for k, v in rt.items() if not k.startswith("controller_diag")}
+        # the rclpy floor with the scheduling of the top-level realtime_* keys
+        rt = _realtime_phase(args, log_dir, env, runs[-1], pin if runs[-1] else None,
+                             loop="relay")
+        for key in ("realtime_on_time_fraction", "realtime_latency_median_s",
+                    "realtime_latency_p99_s"):
+            result[f"relay_{key}"] = rt[key]
+            result[f"{key}_vs_relay"] = _ratio(result[key], rt[key])
+        result["relay_realtime_tick_rate_hz"] = rt["realtime_tick_rate_hz"]
 
     # ---- controller compute per tick -----------------------------------------------------
     diag = result.get("controller_diagnostics_realtime") or result.get(
@@ -839,6 +871,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def _ratio(value: float | None, floor: float | None) -> float | None:
+    """``value / floor`` (the controller's figure over the relay's); None if either is
+    missing or not finite, or the floor is 0."""
+    if value is None or not floor or not math.isfinite(value) or not math.isfinite(floor):
+        return None
+    return float(value) / float(floor)
+
+
 def _parse_affinity(text: str) -> tuple[int, int] | None:
     """``"0,1"`` → (0, 1); ``"auto"`` → the first two CPUs (None with one); ``"none"`` →
     None; UserError otherwise or for a CPU this process may not use."""
@@ -860,12 +900,25 @@ def _parse_affinity(text: str) -> tuple[int, int] | None:
     return sim, ctrl
 
 
+def _loop_node(loop: str, params: Mapping[str, Any], log_dir: Path, env: Mapping[str, str],
+               label: str) -> NodeProcess:
+    """The node answering sim_arm: the controller, or the bench's rclpy relay
+    (:mod:`aac_ros.bench.relay`) with the same parameters."""
+    if loop == "relay":
+        return NodeProcess("relay", params, log_dir=log_dir, env=env,
+                           label=label.replace("controller", "relay", 1),
+                           module="aac_ros.bench.relay")
+    return NodeProcess("controller", params, log_dir=log_dir, env=env, label=label)
+
+
 def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
-                    priority: int, pin: tuple[int, int] | None = None) -> dict[str, Any]:
+                    priority: int, pin: tuple[int, int] | None = None,
+                    loop: str = "controller") -> dict[str, Any]:
     """sim_arm (realtime, 1 kHz) + controller for ``--realtime-seconds``; the real-time keys.
 
     ``priority`` > 0 runs both nodes with ``realtime_priority`` (SCHED_FIFO for all their
     threads); 0 = normal scheduling. ``pin`` = (sim CPU, controller CPU) for ``cpu_affinity``.
+    ``loop="relay"``: the rclpy relay in the controller's place (same scheduling).
     """
     from aac_ros.bench.common import progress
 
@@ -875,7 +928,7 @@ def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
     sim_extra = {"cpu_affinity": [pin[0]]} if pin else {}
     ctrl_extra = {"cpu_affinity": [pin[1]]} if pin else {}
     progress(f"bench loop: real time 1 kHz for {args.realtime_seconds:g} s (sim_arm + "
-             f"controller, {what})")
+             f"{loop}, {what})")
     probe = Probe("aac_bench_probe_rt", joint_states=False, commands=False, policies=False)
     procs = []
     tag = f"realtime.prio{priority}"
@@ -883,9 +936,8 @@ def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
         procs.append(NodeProcess("sim_arm", {"mode": "realtime", "realtime_priority": priority,
                                              **sim_extra},
                                  log_dir=log_dir, env=env, label=f"sim_arm.{tag}"))
-        procs.append(NodeProcess("controller", {"use_sim_time": False,
-                                                "realtime_priority": priority, **ctrl_extra},
-                                 log_dir=log_dir, env=env, label=f"controller.{tag}"))
+        procs.append(_loop_node(loop, {"use_sim_time": False, "realtime_priority": priority,
+                                       **ctrl_extra}, log_dir, env, f"controller.{tag}"))
         first = _wait_diag(probe, "sim_arm", args.startup_timeout, since=time.perf_counter(),
                            pred=lambda st: _sim_ticks(st) > 0)
         if first is None:
@@ -922,7 +974,7 @@ def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
                                    "received (latency_median_us, latency_p99_us)",
         "controller_diagnostics_realtime": ctrl.values if ctrl else None,
     }
-    progress(f"bench loop: real time ({what}) on-time {out['realtime_on_time_fraction']:.4f}, "
+    progress(f"bench loop: real time ({loop}, {what}) on-time {out['realtime_on_time_fraction']:.4f}, "
              f"{out['realtime_tick_rate_hz']:.0f} ticks/s, latency median "
              f"{out['realtime_latency_median_s'] * 1e3:.3f} ms")
     return out
@@ -949,33 +1001,39 @@ def _bag_missing_ticks(bag: Path, dt_ns: int = 1_000_000) -> int | None:
 
 
 def _lockstep_tuned_phase(args: Any, log_dir: Path, env: Mapping[str, str],
-                          pin: tuple[int, int] | None) -> dict[str, Any]:
+                          pin: tuple[int, int] | None, loop: str = "controller",
+                          prio: int | None = None) -> dict[str, Any]:
     """The lockstep stack with sim_arm and controller at ``--realtime-priority`` (SCHED_FIFO),
     pinned to one CPU each, and the recorder at that priority − 10 (so that it keeps up with
     the faster loop); the planner at normal scheduling. Steps/s and what the recorder missed.
+
+    ``loop="relay"``: the rclpy relay in the controller's place; ``prio=0``: the same stack
+    with normal scheduling (no pinning unless ``pin``).
     """
     from aac_ros.bench.common import progress
 
-    prio = args.realtime_priority
-    rec_prio = max(1, prio - 10)
-    where = f", sim_arm on CPU {pin[0]}, controller on CPU {pin[1]}" if pin else ""
-    progress(f"bench loop: lockstep again with SCHED_FIFO {prio}{where}, recorder FIFO "
-             f"{rec_prio}")
-    bag = log_dir / "bag_lockstep_tuned"
-    probe = Probe("aac_bench_probe_tuned", joint_states=False, commands=False, policies=False)
+    prio = args.realtime_priority if prio is None else prio
+    rec_prio = max(1, prio - 10) if prio else 0
+    where = f", sim_arm on CPU {pin[0]}, {loop} on CPU {pin[1]}" if pin else ""
+    progress(f"bench loop: lockstep with {loop}, "
+             + (f"SCHED_FIFO {prio}{where}, recorder FIFO {rec_prio}" if prio
+                else f"normal scheduling{where}"))
+    tag = f"lockstep_{'tuned' if prio else 'normal'}{'_relay' if loop == 'relay' else ''}"
+    bag = log_dir / f"bag_{tag}"
+    probe = Probe(f"aac_bench_probe_{tag}", joint_states=False, commands=False, policies=False)
     procs: list[NodeProcess] = []
     try:
         procs.append(NodeProcess("recorder", {"use_sim_time": True, "bag_path": str(bag),
                                               "realtime_priority": rec_prio},
-                                 log_dir=log_dir, env=env, label="recorder.lockstep_tuned"))
+                                 log_dir=log_dir, env=env, label=f"recorder.{tag}"))
         procs.append(NodeProcess("sim_arm", {"mode": "lockstep", "realtime_priority": prio,
                                              **({"cpu_affinity": [pin[0]]} if pin else {})},
-                                 log_dir=log_dir, env=env, label="sim_arm.lockstep_tuned"))
-        procs.append(NodeProcess("controller", {"use_sim_time": True, "realtime_priority": prio,
-                                                **({"cpu_affinity": [pin[1]]} if pin else {})},
-                                 log_dir=log_dir, env=env, label="controller.lockstep_tuned"))
+                                 log_dir=log_dir, env=env, label=f"sim_arm.{tag}"))
+        procs.append(_loop_node(loop, {"use_sim_time": True, "realtime_priority": prio,
+                                       **({"cpu_affinity": [pin[1]]} if pin else {})},
+                                log_dir, env, f"controller.{tag}"))
         procs.append(NodeProcess("planner", {"use_sim_time": True}, log_dir=log_dir, env=env,
-                                 label="planner.lockstep_tuned"))
+                                 label=f"planner.{tag}"))
         _measure_sim_rate(probe, 2.0, args.startup_timeout)  # warm-up
         m = _measure_sim_rate(probe, args.lockstep_seconds, 30.0)
         applied = _status_number(m["last"], "realtime_priority")
@@ -983,7 +1041,7 @@ def _lockstep_tuned_phase(args: Any, log_dir: Path, env: Mapping[str, str],
         stop_all(reversed(procs))
         probe.close()
     missing = _bag_missing_ticks(bag)
-    progress(f"bench loop: lockstep (tuned) {m['steps_per_s']:.0f} steps/s, recorder missed "
+    progress(f"bench loop: lockstep ({tag}) {m['steps_per_s']:.0f} steps/s, recorder missed "
              f"{missing} states")
     return {"lockstep_steps_per_s": m["steps_per_s"],
             "lockstep_realtime_factor": m["realtime_factor"],
