@@ -375,6 +375,12 @@ def test_effort_scale_at_run_time_is_checked_and_takes_effect(stack):
         assert not res.successful and "use_sim_time" in res.reason
         res = client.set_one("controller", "max_stamp_gap", 9.0)  # read-only
         assert not res.successful and res.reason
+        for bad in (1e-300, 1e11, 1e300):  # a watchdog that cannot work is refused
+            res = client.set_one("controller", "state_timeout", bad)
+            assert not res.successful and "state_timeout" in res.reason, (bad, res)
+        res = client.set_one("controller", "state_timeout", 0.6)
+        assert res.successful, res.reason
+        assert client.get("controller", "state_timeout") == [0.6]
         res = client.set_one("controller", "effort_scale", SCALE)
         assert res.successful, res.reason
         assert client.get("controller", "effort_scale") == [SCALE]

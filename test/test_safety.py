@@ -171,18 +171,23 @@ def test_policy_start_far_ahead_or_over_is_rejected_and_the_plan_stays(arm, reac
     q, v = rest(arm)
     ctl.offer_policy(reach)
     assert ctl.command(0, q, v) is not None and ctl.tracker.mode == "tracking"
-    late = _mutated(reach, plan_id=lambda i: 8, start_sec=lambda s: 10**9)  # 1e300 s in spirit
-    assert ctl.offer_policy(late) is None  # structure fine; time is checked at the next tick
+    late = _mutated(reach, plan_id=lambda i: 8, start_sec=lambda s: 10**9)
+    problem = ctl.offer_policy(late)  # there is a timeline: the time is checked at once
+    assert problem and "start_time" in problem
     tau = ctl.command(MS, q, v)
-    assert ctl.policy_error and "start_time" in ctl.policy_error
     assert tau is not None and ctl.tracker.policy is reach  # the active plan is kept
     end = reach.steps
     for k in range(2, end + 5):
         ctl.command(k * MS, q, v)
-    ctl.offer_policy(_mutated(reach, plan_id=lambda i: 10))  # started at 0: over by now
+    problem = ctl.offer_policy(_mutated(reach, plan_id=lambda i: 10))  # started at 0: over
+    assert problem and "ended" in problem
     ctl.command((end + 5) * MS, q, v)
-    assert ctl.policy_error and "ended" in ctl.policy_error
     assert ctl.tracker.mode == "holding"
+    # without a timeline yet, the time is checked at the first trusted state
+    fresh, _ = make(arm)
+    assert fresh.offer_policy(_mutated(reach, plan_id=lambda i: 11)) is None
+    fresh.command((end + 5) * MS, q, v)
+    assert fresh.policy_error and "ended" in fresh.policy_error
 
 
 def test_redelivered_plan_is_not_rerun_and_cancel_drops_the_plan(arm, reach):
@@ -350,3 +355,60 @@ def test_invariant_holds_for_random_states_stamps_and_policies(arm, reach, data)
         tau = ctl.command(t, q, v)
         if tau is not None:
             assert within_limits(tau, ctl.limits), (tau, ctl.limits.effort)
+
+
+# ---- found by an adversarial review ---------------------------------------------------------------
+
+def test_repeated_state_after_a_lower_effort_limit_is_clipped_to_it(arm):
+    ctl, _ = make(arm)
+    q, v = rest(arm)
+    v = v + 50.0  # fast (but plausible): the hold saturates
+    tau = ctl.command(0, q, v).copy()
+    assert np.any(np.abs(tau) >= ctl.limits.effort - 1e-9)
+    low = 0.1 * ctl.limits.effort
+    ctl.set_effort_limit(low)
+    again = ctl.command(0, q, v)  # the same stamp: a re-published state
+    assert again is not None and np.all(np.abs(again) <= low + 1e-12), (again, low)
+
+
+@pytest.mark.parametrize("index, value", [(2, 1e300), (2, -1e300), (3, 1e300), (3, -1.0),
+                                          (3, 1e9), (3, 0.5), (1, 5.9), (1, -3.0), (2, 2.0**31)])
+def test_header_start_and_id_must_be_whole_and_in_range(arm, reach, index, value):
+    ctl, _ = make(arm)
+    d = reach.to_array()
+    d[index] = value
+    with pytest.raises(PolicyRejected) as err:
+        ctl.parse_policy(d)
+    assert err.value.reason == "malformed"
+
+
+def test_negative_stamps_are_not_a_timeline(arm):
+    ctl, faults = make(arm)
+    q, v = rest(arm)
+    answered = [ctl.command(-5 * 10**9, q, v) is not None for _ in range(20)]
+    answered += [ctl.command(-5 * 10**9 - k * 10**8, q, v) is not None for k in range(20)]
+    assert not any(answered) and faults == [safety.STAMP_BACKWARDS]
+    assert ctl.command(0, q, v) is not None  # ROS time 0 onwards is a timeline
+
+
+def test_a_fault_drops_a_plan_waiting_to_be_taken(arm, reach):
+    ctl, _ = make(arm)
+    q, v = rest(arm)
+    ctl.command(0, q, v)
+    ctl.offer_policy(_mutated(reach, plan_id=lambda i: 21))
+    bad = q.copy()
+    bad[0] = np.nan
+    assert ctl.command(MS, bad, v) is None
+    ctl.command(2 * MS, q, v)
+    assert ctl.tracker.policy is None and ctl.tracker.mode == "holding"
+
+
+def test_a_policy_failing_its_time_check_does_not_displace_a_waiting_one(arm, reach):
+    ctl, _ = make(arm)
+    q, v = rest(arm)
+    ctl.command(0, q, v)
+    good = _mutated(reach, plan_id=lambda i: 31)
+    assert ctl.offer_policy(good) is None
+    assert ctl.offer_policy(_mutated(reach, plan_id=lambda i: 32, start_sec=lambda s: 10**6))
+    ctl.command(MS, q, v)
+    assert ctl.tracker.policy is good

@@ -48,6 +48,15 @@ PER_JOINT_COEFFICIENTS = 6
 HEADER_FIXED = 8
 
 
+MAX_JOINTS = 1000         #: bounds of the header's counts (a parser limit, not a policy check)
+MAX_STEPS = 2**31 - 1
+
+
+def _whole(x: float, lo: int, hi: int) -> bool:
+    """Whether the header value ``x`` is a whole number in ``[lo, hi]`` (False for NaN/inf)."""
+    return bool(np.isfinite(x) and x == np.floor(x) and lo <= x <= hi)
+
+
 def per_joint_columns(n: int) -> np.ndarray:
     """(n, 3) column indices of joint j's own state ``[θ_j, θ̄_j, θ̇_j]`` in ``x``."""
     j = np.arange(n)
@@ -204,8 +213,13 @@ class Policy:
         version, plan_id, sec, nsec, dt, n, T, C = data[:HEADER_FIXED]
         if version not in (FORMAT_VERSION, FORMAT_VERSION_PER_JOINT):
             raise ValueError(f"unsupported policy format version {version}")
-        if not (n >= 1 and T >= 0 and n == int(n) and T == int(T)):
+        if not (_whole(n, 1, MAX_JOINTS) and _whole(T, 0, MAX_STEPS)):
             raise ValueError(f"bad policy dimensions n={n}, T={T}")
+        # builtin_interfaces/Time: int32 seconds, nanoseconds in [0, 1e9); plan id a whole number
+        if not (_whole(sec, -2**31, 2**31 - 1) and _whole(nsec, 0, 999_999_999)):
+            raise ValueError(f"bad policy start time sec={sec}, nanosec={nsec}")
+        if not _whole(plan_id, 0, 2**53):
+            raise ValueError(f"bad policy plan id {plan_id}")
         n, T = int(n), int(T)
         per_joint = version == FORMAT_VERSION_PER_JOINT
         expected_C = PER_JOINT_COEFFICIENTS if per_joint else 3 * n + 3

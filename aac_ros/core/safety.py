@@ -42,6 +42,7 @@ from aac_ros.core.policy import Policy, PolicyTracker
 # reason codes (README "Safety"; on /diagnostics as `fault` / `reason`)
 STATE_NOT_FINITE = "state_not_finite"
 STATE_OUT_OF_RANGE = "state_out_of_range"
+STATE_UNUSABLE = "state_unusable"
 STAMP_FROZEN = "stamp_frozen"
 STAMP_BACKWARDS = "stamp_backwards"
 STAMP_LEAP = "stamp_leap"
@@ -177,14 +178,15 @@ def check_policy_time(policy: Policy, now_ns: int, limits: SafetyLimits) -> None
     """
     if policy.is_cancel:
         return
-    ahead = (policy.start_ns - now_ns) * 1e-9
-    if ahead > limits.max_policy_start_delay:
-        raise PolicyRejected("start_time", f"policy starts {ahead:.6g} s after the controller's "
-                             f"time (max_policy_start_delay {limits.max_policy_start_delay:g} s):"
-                             " another clock or a restarted one?")
+    ahead_ns = policy.start_ns - now_ns  # integers: no overflow whatever the header says
+    if ahead_ns > int(limits.max_policy_start_delay * 1e9):
+        raise PolicyRejected("start_time", f"policy starts {ahead_ns / 1e9:.6g} s after the "
+                             "controller's time (max_policy_start_delay "
+                             f"{limits.max_policy_start_delay:g} s): another clock or a "
+                             "restarted one?")
     end_ns = policy.start_ns + int(round(policy.steps * policy.dt * 1e9))
     if end_ns <= now_ns:
-        raise PolicyRejected("start_time", f"policy ended {(now_ns - end_ns) * 1e-9:.6g} s "
+        raise PolicyRejected("start_time", f"policy ended {(now_ns - end_ns) / 1e9:.6g} s "
                              "before the controller's time")
 
 
@@ -234,8 +236,11 @@ class StateGate:
         if code != tick.STATE_OK:
             self.reason, self.detail = self._describe(code, q, v)
             return self.REJECT
+        if t_ns < 0:  # ROS time starts at 0: a negative stamp is no time at all
+            self.reason, self.detail = STAMP_BACKWARDS, f"negative stamp {t_ns / 1e9:.6g} s"
+            return self.REJECT
         last = self.last_ns
-        if last < 0:
+        if last < 0:  # no timeline yet (stamps are >= 0 from here on)
             self.last_ns = t_ns
             return self.ACCEPT
         d = t_ns - last
@@ -334,11 +339,22 @@ class SafeController:
         key = (policy.plan_id, policy.start_ns)
         if key in self._seen and not policy.is_cancel:
             return None  # the same plan delivered again (transient local): already handled
+        if self.gate.last_ns >= 0:  # a timeline: check the time now, so that a policy
+            try:                     # that fails it never displaces a good one waiting
+                check_policy_time(policy, self.gate.last_ns, self.limits)
+            except PolicyRejected as exc:
+                return self._reject_policy(exc)
         self._seen[key] = None
         while len(self._seen) > self.SEEN_POLICIES:
             self._seen.popitem(last=False)
         self._pending = policy
         return None
+
+    def set_effort_limit(self, effort_limit: np.ndarray) -> None:
+        """New saturation limits (N·m, > 0) from the next command on; a command kept for
+        re-published states is clipped to them at once."""
+        self.torque.set_effort_limit(effort_limit)
+        tick.clip_count(self._out.copy(), self.torque._lo, self.torque._hi, self._out)
 
     def _reject_policy(self, exc: PolicyRejected) -> str:
         self.rejected_policies += 1
@@ -351,6 +367,8 @@ class SafeController:
             check_policy_time(policy, self.gate.last_ns, self.limits)
         except PolicyRejected as exc:
             return self._reject_policy(exc)
+        except Exception as exc:  # noqa: BLE001 - a policy that breaks the check is rejected
+            return self._reject_policy(PolicyRejected("malformed", f"{type(exc).__name__}: {exc}"))
         self.tracker.set_policy(policy)
         self.policies += 1
         self.activated = policy
@@ -367,7 +385,7 @@ class SafeController:
         verdict = gate.check(t_ns, q, v)
         if verdict == StateGate.REPEAT:
             self.repeated_states += 1
-            return self._out if self._have_command and not self.fault else None
+            return self._out if self._have_command and not self.fault else None  # (clipped)
         if verdict == StateGate.REJECT:
             self.rejected_states += 1
             self._enter_fault(gate.reason, gate.detail)
@@ -407,8 +425,9 @@ class SafeController:
         self._enter_fault(reason, text)
 
     def _enter_fault(self, reason: str, text: str) -> None:
-        """Drop the plan; report once per fault (not per sample)."""
+        """Drop the plan (and one waiting to start); report once per fault (not per sample)."""
         self.tracker.drop_plan()
+        self._pending = None
         self._have_command = False
         if self.fault == reason:
             return

@@ -339,7 +339,7 @@ class ParameterGuard:
         for name, spec, value in changes:
             try:
                 spec.on_change(value)
-            except ValueError as exc:  # (UserError is one)
+            except Exception as exc:  # noqa: BLE001 - ValueError (UserError is one) or worse
                 for done in reversed(applied):
                     done.on_change(done.value)
                 return _refused(f"parameter {name!r}: {exc}")

@@ -75,6 +75,11 @@ def unit_fraction(v: float) -> str | None:
     return None if 0.0 < v <= 1.0 else "must be in (0, 1]"
 
 
+def watchdog_range(v: float) -> str | None:
+    """Check: a watchdog timeout in [0.01, 3600] s."""
+    return None if 0.01 <= v <= 3600.0 else "must be in [0.01, 3600] s"
+
+
 def at_least_one(v: int) -> str | None:
     """Check: ≥ 1."""
     return None if v >= 1 else "must be >= 1"
@@ -94,8 +99,8 @@ class Controller(Node):
         dt = declare(self, "dt", 1e-3, "nominal tick, s (integral-state updates; a policy's "
                      "step must equal it)", check=positive)
         self.state_timeout = declare(self, "state_timeout", 0.5, "watchdog: fault when no joint "
-                                     "state arrived for this long (wall), s", check=positive,
-                                     on_change=self._set_state_timeout)
+                                     "state arrived for this long (wall), s, in [0.01, 3600]",
+                                     check=watchdog_range, on_change=self._set_state_timeout)
         hp = declare(self, "hold_p_angle", 2.0e5, "holding regulator: angle weight",
                      check=positive)
         hi = declare(self, "hold_p_integral", 1.0e6, "holding regulator: integral weight",
@@ -229,17 +234,14 @@ class Controller(Node):
 
     # ---- runtime parameters -------------------------------------------------------------------
     def _set_effort_scale(self, scale: float) -> None:
-        self.torque.set_effort_limit(np.asarray(self.model.effort_limit, float) * scale)
+        self.safe.set_effort_limit(np.asarray(self.model.effort_limit, float) * scale)
 
     def _set_state_timeout(self, timeout: float) -> None:
-        self.state_timeout = timeout
+        timer = self.create_timer(timeout / 4.0, self._watchdog, clock=steady_clock())
+        old, self._watchdog_timer = self._watchdog_timer, timer  # the new one first: if it
+        self.destroy_timer(old)                                    # failed, the old one stays
+        self.state_timeout, self._check_period = timeout, timeout / 4.0
         self._silent_checks = 0
-        if hasattr(self, "_watchdog_timer"):
-            self._watchdog_timer.cancel()
-            self.destroy_timer(self._watchdog_timer)
-            self._check_period = timeout / 4.0
-            self._watchdog_timer = self.create_timer(self._check_period, self._watchdog,
-                                                     clock=steady_clock())
 
     # ---- callbacks --------------------------------------------------------------------------
     def _on_policy(self, msg: Float64MultiArray) -> None:
@@ -285,6 +287,11 @@ class Controller(Node):
         try:
             dec = self._decoder
             if not dec.decode(data) and not self._decode_slowly(data):
+                from aac_ros.core.safety import STATE_UNUSABLE
+
+                self.unanswered += 1
+                self.safe.fail(STATE_UNUSABLE, "a joint state without every joint of the arm, "
+                               "with arrays of the wrong length, or undecodable")
                 return
             if self._parsed:
                 self._take_parsed()
