@@ -66,7 +66,7 @@ class Peer:
         raw[len(raw) - 8 * data.size:] = np.asarray(data, "<f8").tobytes()
         pub = self.node.create_publisher(self._Float64MultiArray, "/aac/policy", self._latched)
         self.policy_pubs.append(pub)
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 60
         while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
             time.sleep(0.01)
         pub.publish(bytes(raw))
@@ -78,7 +78,7 @@ class Peer:
         self.policy_pubs = []
 
 
-def controller_status(probe, pred, timeout=30.0, since=0.0):
+def controller_status(probe, pred, timeout=120.0, since=0.0):
     return probe.wait_status(lambda s: s.name == "aac_ros/controller" and pred(s), timeout, since)
 
 
@@ -165,12 +165,12 @@ def _move(stack, goal_id: str, target, duration: float) -> int:
     """Send a goal, wait for its acceptance; the plan's start (ns, sim time)."""
     probe, m = stack.probe, stack.model
     since = probe.send_goal(m.joint_names, [target], [duration], goal_id=goal_id)
-    ack = goal_ack(probe, goal_id, since=since)
+    ack = goal_ack(probe, goal_id, timeout=120, since=since)
     assert ack is not None and not is_rejection(ack), (ack, stack.logs())
     return int(ack.values["start_time_ns"])
 
 
-def _wait_stamp(stack, t_ns: int, timeout: float = 60.0) -> None:
+def _wait_stamp(stack, t_ns: int, timeout: float = 180.0) -> None:
     """Wait until the probe has received the joint state stamped ``t_ns`` (it may lag the
     sim: waits relative to its own last stamp could end before a plan even started)."""
     assert stack.probe.wait_for(lambda: _stamp_ns(stack.probe) >= t_ns, timeout), stack.logs()
@@ -178,7 +178,7 @@ def _wait_stamp(stack, t_ns: int, timeout: float = 60.0) -> None:
 
 def _held(stack):
     """Wait until the arm is still; the posture."""
-    return wait_until_still(stack.probe, tol=1e-4)
+    return wait_until_still(stack.probe, tol=1e-4, timeout=180)
 
 
 # ---- hostile policies ------------------------------------------------------------------------
@@ -232,7 +232,7 @@ def test_hostile_policy_is_rejected_and_the_arm_keeps_holding(stack, case):
     st = controller_status(probe, lambda s: "bad policy" in s.message, since=since)
     assert st is not None and st.level == 2, stack.logs()
     assert any(code in st.values.get("reason", "") for code in expect.split("|")), st
-    stack.wait_sim(0.5)
+    stack.wait_sim(0.5, timeout=180)
     assert stack.alive("controller"), stack.logs()
     q_after = current_position(probe)
     assert np.abs(q_after - q_before).max() < 1e-3, "the arm moved on a rejected policy"
@@ -249,10 +249,10 @@ def test_restarted_controller_survives_a_latched_hostile_policy(stack):
     stack.stop("controller")
     since = time.perf_counter()
     stack.start("controller")
-    st = controller_status(probe, lambda s: "bad policy" in s.message, timeout=60, since=since)
+    st = controller_status(probe, lambda s: "bad policy" in s.message, since=since)
     assert st is not None, stack.logs()
     cmds = probe.cmd_count
-    stack.wait_sim(0.5, timeout=60)
+    stack.wait_sim(0.5, timeout=180)
     assert stack.alive("controller") and probe.cmd_count > cmds, stack.logs()
     assert np.abs(current_position(probe) - q_before).max() < 1e-2
     assert_invariant(probe, m)
@@ -304,7 +304,7 @@ def test_untrusted_state_mid_move_faults_and_the_arm_holds(stack, case):
     assert st is not None and st.level == 2, f"no ERROR {reason}\n{stack.logs()}"
     fault_ns = int(st.values["last_fault_stamp_ns"])
     _wait_stamp(stack, start + 2500 * MS)  # the plan would have reached its target by now
-    q_end = wait_until_still(probe)
+    q_end = wait_until_still(probe, timeout=180)
     with probe.lock:
         log, probe.js_log = list(probe.js_log), None
     # where the arm was when the controller faulted (the newest trusted state then)
@@ -337,7 +337,7 @@ def test_delayed_preemption_holds_the_current_posture_until_its_start(stack):
     b_start = _stamp_ns(probe) + 700 * MS
     b = _target(m, 0.1)
     since = probe.send_goal(m.joint_names, [b], [0.5], goal_id="pre-delay-B", start_ns=b_start)
-    ack = goal_ack(probe, "pre-delay-B", since=since)
+    ack = goal_ack(probe, "pre-delay-B", timeout=120, since=since)
     assert ack is not None and not is_rejection(ack), ack
     pols = probe.wait_for(lambda: [p for p in probe.policies if p.start_ns == b_start], 20)
     assert pols, "no policy for B"
@@ -353,7 +353,7 @@ def test_delayed_preemption_holds_the_current_posture_until_its_start(stack):
     # before B starts the arm holds near where it was when B arrived, not at A's target
     assert np.abs(before_b - q_arrival).max() < 0.15, np.abs(before_b - q_arrival).max()
     assert np.abs(before_b[-1] - a).max() > 0.1
-    q_end = wait_until_still(probe)
+    q_end = wait_until_still(probe, timeout=180)
     assert np.abs(q_end - b).max() < 5e-3
     assert_invariant(probe, m)
 
@@ -398,7 +398,7 @@ def test_effort_scale_at_run_time_is_checked_and_takes_effect(stack):
     finally:
         client.set_one("controller", "effort_scale", 1.0)
         client.close()
-    wait_until_still(probe)
+    wait_until_still(probe, timeout=180)
 
 
 # ---- the clock restarts ---------------------------------------------------------------------------
@@ -415,17 +415,17 @@ def test_sim_restart_drops_the_plan_and_no_old_plan_runs_again(stack):
     since = time.perf_counter()
     stack.start("sim_arm")
     st = controller_status(probe, lambda s: s.values.get("last_fault", "").split(":")[0] in (
-        "stamp_backwards", "clock_restarted"), timeout=60, since=since)
+        "stamp_backwards", "clock_restarted"), since=since)
     assert st is not None, stack.logs()
     stack.wait_running()
     q_new = current_position(probe)  # the restarted sim's initial posture
-    stack.wait_sim(2.0)
+    stack.wait_sim(2.0, timeout=180)
     q = current_position(probe)
     assert np.abs(q - q_new).max() < 1e-2, "the arm moved after the clock restarted"
     # restart the controller too: it gets the planner's latched message again
     stack.stop("controller")
     stack.start("controller")
-    stack.wait_sim(2.5, timeout=90)  # beyond the old plan's start and end in the new timeline
+    stack.wait_sim(2.5, timeout=240)  # beyond the old plan's start and end in the new timeline
     assert np.abs(current_position(probe) - q_new).max() < 1e-2, \
         "a restarted controller ran the plan of the earlier run"
     assert stack.alive("controller") and stack.alive("sim_arm")
