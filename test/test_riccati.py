@@ -322,3 +322,49 @@ def test_hold_gains_stabilise_and_match_dare():
     # DARE residual is zero for the returned gain
     res = A3.T @ P @ A3 - P + 1e-3 * w.p_joint() - (A3.T @ P @ B3[:, None]) @ K[None, :]
     assert np.abs(res).max() <= 1e-8 * np.abs(P).max()
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_numpy_path_equals_numba_kernels(shared):
+    """``solve(..., fast=False)`` (the numpy sweep a node uses while its kernels compile) gives
+    the policy, value and expected trajectory of the separable kernel; also per-joint weights,
+    ω, noise and a discount; retarget on a numpy solution stays on numpy."""
+    rng = np.random.default_rng(7)
+    n = 7
+    pr = R.reach_problem(rng.uniform(-1, 1, (3, n)), [0.4, 0.8, 1.3], dt=1e-3, window=0.3,
+                         noise_c=0.2, discount=1.5)
+    if not shared:
+        scale = rng.uniform(0.5, 2.0, n)
+        p = np.broadcast_to(pr.p, (pr.steps + 1, n, 3, 3)) * scale[None, :, None, None]
+        q = np.broadcast_to(pr.q, (pr.steps, n)) * rng.uniform(0.5, 2.0, n)
+        pr = R.SeparableAACProblem(pr.dt, n, p, q, pr.y, rng.standard_normal((pr.steps, n)),
+                                   pr.k, pr.gate, pr.discount, pr.c)
+    fast, slow = R.solve(pr), R.solve(pr, fast=False)
+    assert slow._numpy and not fast._numpy
+
+    def close(a, b, rel=1e-9):
+        np.testing.assert_allclose(a, b, rtol=0, atol=rel * np.abs(b).max())
+
+    close(slow.w1, fast.w1)
+    close(slow.w2, fast.w2)
+    close(slow.K_joint, fast.K_joint)
+    close(slow.s, fast.s)
+    close(slow.const, fast.const)
+    x0 = rng.standard_normal(3 * n)
+    close(slow.expected_trajectory(x0), fast.expected_trajectory(x0))
+    assert abs(slow.value(x0) - fast.value(x0)) <= 1e-9 * abs(fast.value(x0))
+    re = R.retarget(slow, pr)
+    assert re._numpy
+    close(re.w1, fast.w1)
+    # the coupled form without numba kernels is the dense reference
+    dense = R.solve(pr.to_coupled(), fast=False)
+    close(dense.w1, fast.w1, 1e-8)
+    close(dense.w2, fast.w2, 1e-8)
+
+
+def test_background_warm_up_reports_ready():
+    warm = R.BackgroundWarmUp(("separable",))
+    assert warm.wait(600)
+    assert warm.ready and warm.error is None and warm.seconds >= 0
+    with pytest.raises(ValueError, match="unknown kernel group"):
+        R.warm_up(("nope",))

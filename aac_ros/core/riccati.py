@@ -72,6 +72,7 @@ try:  # numba is a hard dependency of the package, but keep the module importabl
                               fastmath={"reassoc", "contract", "nsz", "arcp"})
 except ImportError:  # pragma: no cover
     numba = None
+    dgemm_address = None  # the coupled kernel needs numba: solve() takes solve_dense instead
 
     def _njit(f):
         return f
@@ -411,6 +412,7 @@ class AACSolution:
     _P0: Optional[np.ndarray] = field(default=None, repr=False)        # (3n, 3n) P_0 when P is lazy
     _P_source: Optional[tuple] = field(default=None, repr=False)       # coupled sweep inputs for P
     _k_joint: Optional[np.ndarray] = field(default=None, repr=False)   # (T, n, 3) drift, per joint
+    _numpy: bool = field(default=False, repr=False)  # from the numpy path: no kernel on its methods
 
     @property
     def steps(self) -> int:
@@ -495,7 +497,9 @@ class AACSolution:
                 kj = self._k_joint
             else:
                 kj = np.ascontiguousarray(self.k[:, perm].reshape(T, n, 3))
-            out = _rollout_separable(self.dt, xj, K, self.w1, kj, self.gate)
+            rollout = (_rollout_separable_numpy if self._numpy or numba is None
+                       else _rollout_separable)
+            out = rollout(self.dt, xj, K, self.w1, kj, self.gate)
             X = np.empty((T + 1, 3 * n))
             X[:, perm] = out.reshape(T + 1, 3 * n)
             return X
@@ -604,6 +608,90 @@ def solve_dense(problem: AACProblem) -> AACSolution:
     if not (np.all(np.isfinite(P[0])) and np.all(np.isfinite(s[0]))):
         raise FloatingPointError("the Riccati sweep diverged (NaN/inf in the value function)")
     return AACSolution(h, n, w1, s, const, pr.gate, pr.k, _w2=w2, _P=P, _Quu=Quu_all)
+
+
+# --------------------------------------------------------------------------------------------
+# Plain numpy path of the separable sweep (no compilation: usable while the kernels compile)
+# --------------------------------------------------------------------------------------------
+
+def _separable_outputs(T: int, n: int, J: int) -> tuple:
+    """Empty ``(P, K, Quu, s, const, kff)`` of a separable sweep (T steps, n joints, J weights)."""
+    return (np.empty((T + 1, J, 3, 3)), np.empty((T, J, 3)), np.empty((T, J)),
+            np.empty((T + 1, 3 * n)), np.empty(T + 1), np.empty((T, n)))
+
+
+def _sweep_separable_numpy(h, gamma, p, q, y, omega, k, gate, c):
+    """The separable sweep of :func:`_sweep_separable` in numpy: the same per-joint formulas as
+    3×3 / (n, 3) array products per step (a Python loop over the steps only).
+
+    Returns ``(P, K, Quu, s, const, kff)`` like the kernel's output arrays; raises
+    FloatingPointError where the kernel reports a failing step.
+    """
+    T, n = omega.shape
+    J = q.shape[1]
+    P, K, Quu, s, const, kff = _separable_outputs(T, n, J)
+    hps = h * 0.5 * (p + np.swapaxes(p, -1, -2))   # the kernel reads p's upper triangle symmetrised
+    mats: dict[float, tuple] = {}
+    P[T] = h * p[T]
+    for t in range(T - 1, -1, -1):
+        sg = float(gate[t])
+        if sg not in mats:
+            mats[sg] = zoh_joint(h, sg)
+        A3, B3, _ = mats[sg]
+        Pt = gamma * P[t + 1]                     # (J, 3, 3)
+        PA = Pt @ A3
+        u = B3 @ PA                               # Qux (J, 3)
+        quu = h * q[t] + (Pt @ B3) @ B3           # (J,)
+        if not np.all(quu > 0.0):
+            raise FloatingPointError(f"the Riccati sweep diverged at step {t}")
+        Kt = u / quu[:, None]
+        X = hps[t] + np.swapaxes(A3.T @ PA, -1, -2) - u[:, :, None] * Kt[:, None, :]
+        P[t] = 0.5 * (X + np.swapaxes(X, -1, -2))
+        Quu[t], K[t] = quu, Kt
+    if not np.all(np.isfinite(P[0])):
+        raise FloatingPointError("the Riccati sweep diverged at step 0")
+    # feed-forward, per joint rows (n, 3); J = 1 broadcasts over the joints
+    py = (p @ y[..., None])[..., 0]             # p y per joint (T+1, n, 3)
+    s[T] = (h * py[T]).T.ravel()
+    const[T] = float(np.sum(y[T] * h * py[T]))
+    for t in range(T - 1, -1, -1):
+        A3, B3, D3 = mats[float(gate[t])]
+        S = gamma * s[t + 1].reshape(3, n).T      # s̃ per joint (n, 3)
+        Pt = gamma * P[t + 1]
+        D = k[t] @ D3.T                           # d = D k per joint
+        PD = (Pt @ D[:, :, None])[:, :, 0]
+        Z = S - PD
+        qu = Z @ B3 + h * q[t] * omega[t]
+        quu = Quu[t]
+        ff = qu / quu
+        kff[t] = ff
+        st = h * py[t] + Z @ A3 - (quu * ff)[:, None] * K[t]
+        s[t] = st.T.ravel()
+        noise = h * float(np.sum((Pt @ c[:, :, None])[:, :, 0] * c))
+        c0 = (gamma * const[t + 1] + h * float(np.sum(y[t] * py[t]))
+              + h * float(np.sum(q[t] * omega[t] * omega[t])) + float(np.sum(D * PD))
+              - 2.0 * float(np.sum(S * D)) - float(qu @ ff) + noise)
+        const[t] = c0
+        if not np.isfinite(c0):
+            raise FloatingPointError(f"the feed-forward pass diverged at step {t}")
+    return P, K, Quu, s, const, kff
+
+
+def _rollout_separable_numpy(h, xj, K, kff, kj, gate):
+    """:func:`_rollout_separable` in numpy (vectorised over the joints)."""
+    T, n = kff.shape
+    out = np.empty((T + 1, n, 3))
+    out[0] = xj
+    for t in range(T):
+        s = gate[t]
+        th, ib, v = out[t, :, 0], out[t, :, 1], out[t, :, 2]
+        u = kff[t] - (K[t, :, 0] * th + K[t, :, 1] * ib + K[t, :, 2] * v)
+        k0, k1, k2 = kj[t, :, 0], kj[t, :, 1], kj[t, :, 2]
+        out[t + 1, :, 0] = th + h * v + h * h / 2 * u + h * k0 + h * h / 2 * k2
+        out[t + 1, :, 1] = (ib + s * h * th + s * h * h / 2 * v + s * h ** 3 / 6 * u
+                            + s * h * h / 2 * k0 + h * k1 + s * h ** 3 / 6 * k2)
+        out[t + 1, :, 2] = v + h * u + h * k2
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -1146,16 +1234,19 @@ def _stacked(arr_joint: np.ndarray, n: int) -> np.ndarray:
     return np.ascontiguousarray(np.swapaxes(arr_joint, 1, 2)).reshape(arr_joint.shape[0], 3 * n)
 
 
+def _solve_separable_numpy(pr: SeparableAACProblem) -> AACSolution:
+    gamma = discount_factor(pr.dt, pr.discount)
+    P, K, Quu, s, const, kff = _sweep_separable_numpy(pr.dt, gamma, pr.p, pr.q, pr.y, pr.omega,
+                                                      pr.k, pr.gate, pr.c)
+    return AACSolution(pr.dt, pr.n, kff, s, const, pr.gate, None, K_joint=K, P_joint=P, _Quu=Quu,
+                       _k_joint=pr.k, _numpy=True)
+
+
 def _solve_separable(pr: SeparableAACProblem) -> AACSolution:
     T, n, h = pr.steps, pr.n, pr.dt
     gamma = discount_factor(h, pr.discount)
     J = pr.q.shape[1]
-    P = np.empty((T + 1, J, 3, 3))
-    K = np.empty((T, J, 3))
-    Quu = np.empty((T, J))
-    s = np.empty((T + 1, 3 * n))
-    kff = np.empty((T, n))
-    const = np.empty(T + 1)
+    P, K, Quu, s, const, kff = _separable_outputs(T, n, J)
     bad, bad_ff = _sweep_separable(h, gamma, pr.p, pr.q, pr.y, pr.omega, pr.k, pr.gate, pr.c,
                                    P, K, Quu, s, const, kff)
     if bad >= 0:
@@ -1167,6 +1258,8 @@ def _solve_separable(pr: SeparableAACProblem) -> AACSolution:
 
 
 def _feedforward_separable(pr: SeparableAACProblem, sol: AACSolution) -> AACSolution:
+    if sol._numpy or numba is None:
+        return _solve_separable_numpy(pr)   # gains and feed-forward: the gains are cheap in numpy
     T, n, h = pr.steps, pr.n, pr.dt
     gamma = discount_factor(h, pr.discount)
     s = np.empty((T + 1, 3 * n))
@@ -1238,15 +1331,21 @@ def _solve_coupled(pr: AACProblem) -> AACSolution:
 Problem = Union[AACProblem, SeparableAACProblem]
 
 
-def solve(problem: Problem) -> AACSolution:
+def solve(problem: Problem, fast: bool = True) -> AACSolution:
     """Solve an AAC problem with the fastest applicable sweep.
 
     A :class:`SeparableAACProblem` takes the per-joint kernel; an :class:`AACProblem` with
     noise ``g`` or ``h`` takes :func:`solve_dense`; any other the coupled kernel.
+
+    ``fast=False`` (or numba not installed) uses no numba kernel, so nothing compiles: a
+    separable problem takes the numpy version of its sweep (the same formulas, vectorised over
+    the joints; the policy equals the kernel's to rounding), a coupled one :func:`solve_dense`.
+    This is what a node uses while :class:`BackgroundWarmUp` compiles the kernels.
     """
+    fast = fast and numba is not None
     if isinstance(problem, SeparableAACProblem):
-        return _solve_separable(problem)
-    if problem.g is not None or problem.h is not None:
+        return _solve_separable(problem) if fast else _solve_separable_numpy(problem)
+    if not fast or problem.g is not None or problem.h is not None:
         return solve_dense(problem)
     return _solve_coupled(problem)
 
@@ -1428,14 +1527,82 @@ def hold_gains(dt: float, weights: ReachWeights = HOLD_WEIGHTS) -> np.ndarray:
     return K.ravel()
 
 
-def warm_up() -> float:
-    """Compile (or load from cache) the numba kernels on a tiny problem; returns seconds."""
+#: Kernel groups of :func:`warm_up`: ``separable`` (the reach problem: sweep, feed-forward,
+#: expected trajectory) and ``coupled`` (the coupled sweep and its lazy P).
+KERNEL_GROUPS = ("separable", "coupled")
+
+
+def warm_up(kernels: tuple[str, ...] = KERNEL_GROUPS) -> float:
+    """Compile (or load from cache) the numba kernels of ``kernels`` (see :data:`KERNEL_GROUPS`)
+    on a tiny problem; returns seconds. Without numba there is nothing to compile (0 s)."""
     import time
 
+    unknown = set(kernels) - set(KERNEL_GROUPS)
+    if unknown:
+        raise ValueError(f"unknown kernel group(s) {sorted(unknown)}; known: {KERNEL_GROUPS}")
     t0 = time.perf_counter()
+    if numba is None:  # pragma: no cover
+        return 0.0
     pr = reach_problem(np.zeros((1, 2)), [0.01], dt=1e-3, window=0.005)
-    sol = solve(pr)
-    sol.expected_trajectory(np.zeros(6))
-    retarget(sol, pr)
-    solve(pr.to_coupled())
+    if "separable" in kernels:
+        sol = solve(pr)
+        sol.expected_trajectory(np.zeros(6))
+        retarget(sol, pr)
+    if "coupled" in kernels:
+        solve(pr.to_coupled())
     return time.perf_counter() - t0
+
+
+class BackgroundWarmUp:
+    """:func:`warm_up` in a daemon thread, so that a node can start (and plan with
+    ``solve(..., fast=False)``) while numba compiles or loads its cache.
+
+    Attributes
+    ----------
+    ready : bool
+        The kernels are compiled: ``solve(..., fast=True)`` will not compile.
+    seconds : float or None
+        How long the warm-up took (None while it runs).
+    error : BaseException or None
+        Why it failed (the numpy path stays in use then).
+    """
+
+    def __init__(self, kernels: tuple[str, ...] = KERNEL_GROUPS, on_done=None) -> None:
+        import threading
+
+        self.kernels = tuple(kernels)
+        self.seconds: Optional[float] = None
+        self.error: Optional[BaseException] = None
+        self._on_done = on_done
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="aac-numba-warm-up", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        import time
+
+        t0 = time.perf_counter()
+        try:
+            self.seconds = warm_up(self.kernels)
+        except BaseException as exc:  # noqa: BLE001 - reported through .error and on_done
+            self.error = exc
+            self.seconds = time.perf_counter() - t0
+        self._done.set()
+        if self._on_done is not None:
+            try:
+                self._on_done(self)
+            except Exception:  # noqa: BLE001 - a logging callback must not kill the thread
+                pass
+
+    @property
+    def done(self) -> bool:
+        return self._done.is_set()
+
+    @property
+    def ready(self) -> bool:
+        return self._done.is_set() and self.error is None
+
+    def wait(self, timeout: Optional[float] = None) -> bool:
+        """Wait until the warm-up finished (successfully or not); returns :attr:`ready`."""
+        self._done.wait(timeout)
+        return self.ready

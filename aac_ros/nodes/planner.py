@@ -30,6 +30,14 @@ For each goal:
    level OK and message ``accepted``; level ERROR and message = the reason text (also logged)
    for a rejection; level WARN, reason ``superseded`` and ``superseded_by`` = the newer goal.
 
+Start-up: the node does not wait for numba. Its kernels (the separable sweep and the expected
+trajectory; 30–100 s to compile on a fresh install, a few seconds to load from the cache) are
+compiled in a background thread (:class:`aac_ros.core.riccati.BackgroundWarmUp`, logged
+"planning kernels compiling in the background (numpy sweep until ready)", then "planning
+kernels ready after X s"); until then goals are solved by the numpy version of the same sweep
+(``solve(..., fast=False)``: the same policy to rounding, slower). The acceptance carries
+``solver`` (numba | numpy), the periodic status ``kernels_ready``.
+
 Every goal gets exactly one answer, also under a flood, and a goal that is not accepted
 publishes nothing (the running plan goes on). The subscription callbacks only queue the goal
 (the goal QoS keeps up to 1000 in the reader, :data:`~aac_ros.nodes.common.GOAL_QOS`); a
@@ -195,7 +203,7 @@ class Planner(Node):
                                        check=non_negative,
                                        on_change=set_attribute(self, "max_start_delay"))
 
-        from aac_ros.core.riccati import ReachWeights, warm_up
+        from aac_ros.core.riccati import BackgroundWarmUp, ReachWeights
 
         self.weights = ReachWeights(p_angle=p_angle, p_integral=p_integral,
                                     p_velocity=p_velocity, q=q)
@@ -211,6 +219,7 @@ class Planner(Node):
         self.accepted = 0
         self.rejected = 0
         self.last_solve_ms = float("nan")
+        self.last_solver = ""   # numba | numpy (the background warm-up not done yet)
         self.last_result = ""
         self.undelivered = 0  # previous policy/plan not acknowledged within delivery_timeout
         self.superseded = 0
@@ -219,8 +228,11 @@ class Planner(Node):
         self._clock_ns = -1                  # the ROS clock when last read (back = restart)
         self._latched_plan = False           # a plan (not a cancel) is latched on the topics
 
-        warm = warm_up()
-        self.get_logger().info(f"numba warm-up {warm:.2f} s")
+        # numba compiles (or loads from its cache) the reach-problem kernels in a thread (30-100 s
+        # on a fresh install); until then goals are solved by the numpy sweep (same policy)
+        self.get_logger().info("planning kernels compiling in the background (numpy sweep "
+                               "until ready)")
+        self._kernels = BackgroundWarmUp(("separable",), on_done=self._kernels_done)
         self.diag = Diagnostics(self, "aac_ros/planner")
         self._policy_pub = self.create_publisher(Float64MultiArray, policy_topic, LATCHED_QOS)
         self._plan_pub = self.create_publisher(JointTrajectory, plan_topic, LATCHED_QOS)
@@ -277,6 +289,14 @@ class Planner(Node):
         xyz = (msg.point.x, msg.point.y, msg.point.z)
         self._queue(_Pending(self.plan_id, f"point-{self.point_goals}", msg, {
             "hand_target": " ".join(f"{c:.6g}" for c in xyz)}))
+
+    def _kernels_done(self, warm) -> None:
+        """The warm-up thread finished (called in that thread: log only)."""
+        if warm.error is None:
+            self.get_logger().info(f"planning kernels ready after {warm.seconds:.2f} s")
+        else:
+            self.get_logger().error(f"planning kernels failed to compile after {warm.seconds:.2f}"
+                                    f" s ({_one_line(warm.error)}): the numpy sweep stays in use")
 
     def _queue(self, pending: _Pending) -> None:
         """Add a goal to the pending ones; start the goal timer if it is the first."""
@@ -397,8 +417,9 @@ class Planner(Node):
             "goal_id": goal.goal_id, "result": "accepted", "plan_id": p.seq,
             "start_time": f"{start_ns // 1_000_000_000}.{start_ns % 1_000_000_000:09d}",
             "start_time_ns": str(start_ns), "steps": policy.steps,
-            "solve_ms": self.last_solve_ms, "delivery_wait_ms": (t2 - t1) * 1e3,
-            "publish_ms": (t3 - t2) * 1e3, **(p.extra or {})})])
+            "solve_ms": self.last_solve_ms, "solver": self.last_solver,
+            "delivery_wait_ms": (t2 - t1) * 1e3, "publish_ms": (t3 - t2) * 1e3,
+            **(p.extra or {})})])
         self.get_logger().info(f"goal {goal.goal_id!r} accepted: plan {p.seq}, "
                                f"{policy.steps} steps, solved in {self.last_solve_ms:.1f} ms, "
                                f"published in {(t3 - t1) * 1e3:.1f} ms")
@@ -419,7 +440,9 @@ class Planner(Node):
         problem = reach_problem(goal.targets, goal.times, dt=self.dt, window=self.window,
                                 weights=self.weights, noise_c=self.noise_c,
                                 discount=self.discount)
-        solution = solve(problem)
+        fast = self._kernels.ready
+        self.last_solver = "numba" if fast else "numpy"
+        solution = solve(problem, fast=fast)
         policy = Policy.from_solution(solution, problem.y[:, :, 0], goal.final_target,
                                       plan_id, start_ns)
         return solution, policy, self._policy_message(policy)
@@ -545,7 +568,7 @@ class Planner(Node):
             "superseded": self.superseded, "pending": len(self._pending),
             "plan_id": self.plan_id, "last_solve_ms": self.last_solve_ms,
             "last_result": self.last_result, "undelivered": self.undelivered,
-            "clock_restarts": self.clock_restarts})
+            "clock_restarts": self.clock_restarts, "kernels_ready": self._kernels.ready})
 
 
 def _one_line(exc: BaseException) -> str:
