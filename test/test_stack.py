@@ -179,7 +179,8 @@ class TestLockstep:
         arm = ArmModel.default()
         q_now = np.array([client.posture[j] for j in arm.joint_names])
         target = arm.hand_position(q_now) + np.array([0.04, 0.03, 0.05])
-        start_ns = client.node.get_clock().now().nanoseconds + 300_000_000
+        # send_point first waits until every subscriber has matched: leave room before the start
+        start_ns = client.node.get_clock().now().nanoseconds + 2_000_000_000
         ack = client.send_point(target, start_ns, frame_id="base_link", timeout=20.0)
         assert ack is not None and ack.accepted, ack
         assert ack.goal_id.startswith("point-") and ack.start_ns == start_ns
@@ -438,7 +439,7 @@ def test_composed_stack_reaches_goal_and_records(ros_env, python, tmp_path):
         assert {"sim_arm", "controller", "planner", "recorder"} <= names, names
         target = Q0.copy()
         target[[0, 3]] = [0.6, 1.0]
-        start_ns = node.get_clock().now().nanoseconds + 300_000_000
+        start_ns = node.get_clock().now().nanoseconds + 2_000_000_000  # (send waits to match)
         ack = client.send("composed-1", JOINTS, [target], [0.7], start_ns, timeout=20.0)
         assert ack is not None and ack.accepted, ack
         t_window = start_ns + 700_000_000

@@ -537,11 +537,12 @@ class Probe:
         return wall
 
     def wait_planner_ready(self, timeout: float = 120.0) -> bool:
-        """Wait for the planner's periodic status ``ready`` (it has joint states and its
-        numba kernels are compiled — that can take a minute after a core change) and for its
-        goal subscription."""
+        """Wait for the planner's periodic status ``ready`` with ``kernels_ready`` (it has joint
+        states and its numba kernels are loaded — compiling them can take a minute after a
+        core change; it plans with numpy meanwhile) and for its goal subscription."""
         st = self.wait_status(lambda s: s.name == "aac_ros/planner"
-                              and s.message.startswith("ready"), timeout)
+                              and s.message.startswith("ready")
+                              and s.values.get("kernels_ready", "True") == "True", timeout)
         return st is not None and self.wait_subscribers(timeout)
 
     def wait_subscribers(self, timeout: float = 10.0) -> bool:

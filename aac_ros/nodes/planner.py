@@ -1,7 +1,8 @@
 """``planner`` — turns goals into AAC policies.
 
 Subscribes ``/aac/goal`` (``trajectory_msgs/JointTrajectory``: each point = target angles ξ_i
-and ``time_from_start`` t_i; ``header.stamp`` = start time, zero = now; ``header.frame_id`` =
+and ``time_from_start`` t_i; ``header.stamp`` = start time, zero = now (= when the plan is
+published, if solving it took longer than 20 ms); ``header.frame_id`` =
 goal id, echoed in the acknowledgement) and ``/joint_states`` (only the newest state is kept
 and read when a goal arrives: :class:`~aac_ros.nodes.common.LatestMessage`, no callback per
 state).
@@ -112,6 +113,7 @@ from aac_ros.nodes.common import (ERROR, GOAL_QOS, LATCHED_QOS, OK, STATE_QOS, W
                                   set_stamp_ns, stamp_to_ns, steady_clock, topic_name)
 
 ACK_NAME = "aac_ros/planner/goal"
+SLOW_SOLVE_S = 0.02  #: a goal for "now" solved slower than this starts when published
 #: Delay (s, steady clock) of the one-shot goal timer: a goal callback that finds nothing
 #: pending starts it, it answers what is pending then (the goals queued behind that one too).
 GOAL_DELAY_S = 0.001
@@ -398,6 +400,15 @@ class Planner(Node):
             t0 = time.perf_counter()
             solution, policy, msg = self._solve(goal, p.seq, start_ns)
             t1 = time.perf_counter()
+            if not stamp_to_ns(p.msg.header.stamp) and t1 - t0 > SLOW_SOLVE_S:
+                # "now" is when the plan goes out: after a slow solve (the numpy sweep while
+                # the kernels compile) the controller would otherwise enter it late, or find
+                # it over; the arm holds the posture it was planned from meanwhile
+                later_ns, _ = self._check_clock()
+                if later_ns > start_ns:
+                    start_ns = later_ns
+                    policy.start_sec, policy.start_nanosec = divmod(start_ns, 1_000_000_000)
+                    msg = self._policy_message(policy)
         except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             self.diag.publish_many([self._rejection(p, "solver", f"planning failed: {exc}")])
             return
