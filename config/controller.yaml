@@ -14,7 +14,7 @@ controller:
     effort_scale: 1.0         # fraction (0, 1] of the URDF effort limits (changeable at run time)
     # safety (docs/safety.md): what the controller trusts
     state_position_margin: 0.2    # rad beyond the URDF position limits
-    state_velocity_factor: 10.0   # x the URDF velocity limits
+    state_velocity_factor: 100.0  # x the URDF velocity limits (a filter for garbage)
     max_stamp_gap: 0.5            # s between joint-state stamps
     max_repeated_stamps: 10       # same stamp answered this often in a row, then "frozen"
     stamp_confirm_ticks: 3        # states that confirm a restarted / jumped clock

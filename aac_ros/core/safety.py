@@ -105,7 +105,7 @@ class SafetyLimits:
     effort: np.ndarray
     dt: float = 1e-3
     position_margin: float = 0.2
-    velocity_factor: float = 10.0
+    velocity_factor: float = 100.0
     max_stamp_gap: float = 0.5
     max_repeated_stamps: int = 10
     stamp_confirm_ticks: int = 3

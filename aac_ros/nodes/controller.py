@@ -122,7 +122,7 @@ class Controller(Node):
             position_margin=declare(self, "state_position_margin", 0.2, "a joint state further "
                                     "than this outside the URDF position limits is not "
                                     "trusted, rad", check=non_negative),
-            velocity_factor=declare(self, "state_velocity_factor", 10.0, "a joint state faster "
+            velocity_factor=declare(self, "state_velocity_factor", 100.0, "a joint state faster "
                                     "than this times the URDF velocity limit is not trusted",
                                     check=positive),
             max_stamp_gap=declare(self, "max_stamp_gap", 0.5, "largest trusted step between "
