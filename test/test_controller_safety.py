@@ -78,6 +78,13 @@ class Peer:
         self.policy_pubs = []
 
 
+def _faults(probe) -> int:
+    """The controller's fault count in its newest status (0 before any)."""
+    with probe.lock:
+        items = [st for st in probe.statuses if st.name == "aac_ros/controller"]
+    return int(items[-1].values.get("faults", 0)) if items else 0
+
+
 def controller_status(probe, pred, timeout=120.0, since=0.0):
     return probe.wait_status(lambda s: s.name == "aac_ros/controller" and pred(s), timeout, since)
 
@@ -297,11 +304,13 @@ def test_untrusted_state_mid_move_faults_and_the_arm_holds(stack, case):
     q_mid = current_position(probe)
     assert np.abs(q_mid - q0).max() > 0.02, "the arm did not move"
     t_bad, q_bad, v_bad, reason = _odd_state(m, case, t_ns, q_mid)
+    faults_before = _faults(probe)
     since = time.perf_counter()
     peer.state(t_bad, q_bad, v_bad)
-    st = controller_status(probe, lambda s: s.values.get("last_fault", "").startswith(reason),
-                           since=since)
-    assert st is not None and st.level == 2, f"no ERROR {reason}\n{stack.logs()}"
+    # the immediate report of this fault (not an earlier one with the same reason)
+    st = controller_status(probe, lambda s: s.level == 2 and s.values.get("fault") == reason
+                           and int(s.values.get("faults", 0)) > faults_before, since=since)
+    assert st is not None, f"no ERROR {reason}\n{stack.logs()}"
     fault_ns = int(st.values["last_fault_stamp_ns"])
     _wait_stamp(stack, start + 2500 * MS)  # the plan would have reached its target by now
     q_end = wait_until_still(probe, timeout=180)
@@ -327,32 +336,28 @@ def test_untrusted_state_mid_move_faults_and_the_arm_holds(stack, case):
 # ---- delayed pre-emption ------------------------------------------------------------------------
 
 def test_delayed_preemption_holds_the_current_posture_until_its_start(stack):
+    """B arrives while A is in flight and starts later: until B's start the arm holds the
+    posture it had when B arrived — not A's target, nor where A started."""
     probe, m = stack.probe, stack.model
     q0 = _held(stack)
-    a = _target(m, 0.3, 1.0 if np.abs(q0 - _target(m, 0.3)).max() > 0.2 else -1.0)
-    a_start = _move(stack, "pre-delay-A", a, 1.2)
-    _wait_stamp(stack, a_start + 450 * MS)
-    with probe.lock:
-        probe.js_log = []
-    b_start = _stamp_ns(probe) + 700 * MS
+    a = max((_target(m, 0.4, sign) for sign in (1.0, -1.0)), key=lambda t: np.abs(t - q0).max())
+    a_start = _move(stack, "pre-delay-A", a, 3.0)
+    _wait_stamp(stack, a_start + 500 * MS)
+    b_start = a_start + 2500 * MS  # after B's arrival even if the probe lags the sim by 1.5 s
     b = _target(m, 0.1)
     since = probe.send_goal(m.joint_names, [b], [0.5], goal_id="pre-delay-B", start_ns=b_start)
     ack = goal_ack(probe, "pre-delay-B", timeout=120, since=since)
     assert ack is not None and not is_rejection(ack), ack
-    pols = probe.wait_for(lambda: [p for p in probe.policies if p.start_ns == b_start], 20)
-    assert pols, "no policy for B"
-    _wait_stamp(stack, b_start + 100 * MS)
+    with probe.lock:
+        probe.js_log = []
+    _wait_stamp(stack, b_start + 10 * MS)
     with probe.lock:
         log, probe.js_log = list(probe.js_log), None
-    # B's policy reached the controller within a few ms of the probe: from then on it holds
-    arrival = [t for t, _ in log if t >= b_start - 650 * MS]
-    q_arrival = dict(log)[arrival[0]] if arrival else None
-    assert q_arrival is not None
-    before_b = np.array([q for t, q in log if b_start - 100 * MS <= t <= b_start])
+    before_b = np.array([q for t, q in log if b_start - 300 * MS <= t <= b_start])
     assert before_b.size, "no states before B's start"
-    # before B starts the arm holds near where it was when B arrived, not at A's target
-    assert np.abs(before_b - q_arrival).max() < 0.15, np.abs(before_b - q_arrival).max()
-    assert np.abs(before_b[-1] - a).max() > 0.1
+    assert np.abs(before_b - before_b[-1]).max() < 5e-3, "the arm was not held before B"
+    assert np.abs(before_b[-1] - a).max() > 0.1, "it went on to A's target"
+    assert np.abs(before_b[-1] - q0).max() > 0.02, "it went back to where A started"
     q_end = wait_until_still(probe, timeout=180)
     assert np.abs(q_end - b).max() < 5e-3
     assert_invariant(probe, m)

@@ -435,8 +435,9 @@ def test_composed_stack_reaches_goal_and_records(ros_env, python, tmp_path):
             client.planner_ready() and client.state_ns >= 0
             and node.get_clock().now().nanoseconds > 0), 120.0), "composed stack not up"
         assert proc.poll() is None
-        names = set(node.get_node_names())
-        assert {"sim_arm", "controller", "planner", "recorder"} <= names, names
+        wanted = {"sim_arm", "controller", "planner", "recorder"}  # (node names come with
+        assert client.wait_until(lambda: wanted <= set(node.get_node_names()), 60.0), \
+            set(node.get_node_names())                          # discovery, a little later)
         target = Q0.copy()
         target[[0, 3]] = [0.6, 1.0]
         start_ns = node.get_clock().now().nanoseconds + 2_000_000_000  # (send waits to match)
