@@ -220,7 +220,9 @@ def test_recorder_stop_gives_complete_bag(tmp_path, ros_env, sig):
     try:
         _wait_recording(stack)
         stack.wait_running()
-        stack.wait_sim(0.8, timeout=60)
+        # long enough that the span both saw covers >= 0.5 s even if the loop ran ahead of
+        # one of them while discovery was matching (unpaced lockstep: ~1 s of sim in 0.5 s)
+        stack.wait_sim(2.0, timeout=60)
         rc = stack["recorder"].stop(sig)
         assert rc == 0, f"recorder exit code {rc}:\n{stack['recorder'].stderr()[-3000:]}"
         with stack.probe.lock:

@@ -124,7 +124,8 @@ class TestLockstep:
         stack, client, states, diags = lockstep
         target = Q0.copy()
         target[[0, 3, 5]] = [0.7, 0.9, 0.2]  # shoulder flexion, elbow flexion, wrist flexion
-        start_ns = client.node.get_clock().now().nanoseconds + 500_000_000
+        # send first waits until every subscriber has matched: leave room before the start
+        start_ns = client.node.get_clock().now().nanoseconds + 2_000_000_000
         ack = client.send("reach-1", JOINTS, [target], [0.8], start_ns, timeout=20.0)
         assert ack is not None and ack.accepted, ack
         assert ack.start_ns == start_ns and abs(ack.start_time - start_ns * 1e-9) < 1e-6

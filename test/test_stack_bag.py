@@ -59,7 +59,7 @@ def recorded_reach(tmp_path_factory):
                                  and subscribed("/joint_states", "_planner_latest_joint_states"), 60.0)
         client.spin_for(0.5)
         target = np.array([0.6, 0.4, 0.0, 1.0, 0.0, 0.2, 0.0])
-        start_ns = node.get_clock().now().nanoseconds + 300_000_000
+        start_ns = node.get_clock().now().nanoseconds + 2_000_000_000  # (send waits to match)
         ack = client.send("bag-reach", JOINTS, [target], [0.6], start_ns, timeout=30.0)
         assert ack is not None and ack.accepted, ack
         end_ns = start_ns + 950_000_000

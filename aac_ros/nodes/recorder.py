@@ -28,8 +28,8 @@ until the new one has matched, and a message both deliver is written once. A top
 the bag with its first publisher or message; the publishers' QoS profiles are stored as its
 ``offered_qos_profiles``.
 
-Losses: per topic, the messages the rmw reports lost (message-lost events) plus the gaps of
-exactly periodic stamps (:class:`PeriodGaps`: lockstep ``/joint_states`` and ``/clock``), on
+Losses: per topic, the gaps of exactly periodic stamps (the rmw's message-lost events only
+with :data:`RMW_EVENTS`, off) (:class:`PeriodGaps`: lockstep ``/joint_states`` and ``/clock``), on
 ``/diagnostics`` (``lost <topic>``, level WARN when any) and in ``metadata.yaml``
 ``custom_data`` (:data:`LOST_KEY`, :data:`LOST_TOTAL_KEY`).
 
@@ -67,6 +67,11 @@ from aac_ros.errors import UserError
 from aac_ros.nodes.common import (CLOCK_QOS, DIAG_QOS, GOAL_QOS, LATCHED_QOS, STATE_PUB_QOS,
                                   declare_realtime_priority, run_node)
 from aac_ros.paths import config_path
+
+#: Subscription event callbacks (message lost, incompatible QoS). Off: with the
+#: EventsExecutor they kept a flooded recorder from stopping on SIGINT/SIGTERM, and Fast DDS
+#: reports no lost messages here anyway; losses are counted from stamp gaps.
+RMW_EVENTS = False
 
 NODE_NAME = "recorder"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
@@ -467,7 +472,8 @@ class Recorder(Node):
         return self.create_subscription(
             rec.msg_class, rec.name, on_message, rec.qos, raw=True,
             event_callbacks=SubscriptionEventCallbacks(message_lost=on_lost,
-                                                       incompatible_qos=_ignore_event))
+                                                       incompatible_qos=_ignore_event)
+            if RMW_EVENTS else None)
 
     def _stop_on_fault(self, exc: UserError) -> None:
         """The bag cannot be written any more: remember why and shut the node down (the
