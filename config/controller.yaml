@@ -11,6 +11,7 @@ controller:
     hold_q: 1.0
     hold_integral_limit: 0.01 # rad s, anti-windup of the hold integral
     torque_at_midstep: true   # rnea at the mid-step state of the ZOH model (see TorqueMap)
+    wait_for_plan: false      # true: no command until the first plan is taken
     effort_scale: 1.0         # fraction (0, 1] of the URDF effort limits (changeable at run time)
     # safety (docs/safety.md): what the controller trusts
     state_position_margin: 0.2    # rad beyond the URDF position limits

@@ -217,6 +217,8 @@ def test_through_ros_equals_in_process(python, ros_env, tmp_path):
             rows[tag] = list(csv.DictReader(f))
     res = json.loads((tmp_path / "ros" / "results.json").read_text())
     assert res["settings"]["through_ros"] is True and res["settings"]["trials_through_ros"] == 6
+    # the controller (wait_for_plan) answers t = 0 only once it has the plan: no trial redone
+    assert res["settings"]["through_ros_retries"] == 0
     assert len(rows["core"]) == len(rows["ros"]) == 6
     for a, b in zip(rows["core"], rows["ros"]):
         assert (a["controller"], a["seed"]) == (b["controller"], b["seed"])

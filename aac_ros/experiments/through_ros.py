@@ -9,8 +9,9 @@ current state has arrived, so a run is deterministic for a seed):
   starts at rest at t = 0 with the same noise sequence as the in-process trial of that seed.
 * **AAC**: the ``planner`` process gets the move as a goal (one target pair: end angles at the
   flight time, start "now" = sim time 0, while the sim waits at t = 0 for its first command).
-  Once it has acknowledged the goal, the ``controller`` process is started; it receives the
-  (transient-local) policy and answers the sim's states. The AAC weights and ``dt`` come
+  Once it has acknowledged the goal, the ``controller`` process is started with
+  ``wait_for_plan``; it receives the (transient-local) policy and answers the sim's states from
+  then on (the sim re-publishes its t = 0 state until the first command). The AAC weights and ``dt`` come
   from the experiment config (``-p`` overrides of ``config/planner.yaml``), and so does the
   controller's ``torque_at_midstep``.
 * **CTC, CTC/MJ**: there is no CTC node in the package. An rclpy node inside this process
@@ -45,8 +46,8 @@ REQUIRED = ("aac_ros.nodes.sim_arm", "aac_ros.nodes.controller", "aac_ros.nodes.
 #: Wall-clock limits (s) for one trial's steps.
 START_TIMEOUT = 60.0
 RUN_TIMEOUT = 300.0
-#: Attempts per AAC trial (a trial is redone when the controller answered t = 0 before it had
-#: the policy, i.e. held instead of starting the plan: a start-up race, not the law).
+#: Attempts per AAC trial (a trial is redone if the controller answered t = 0 with anything but
+#: the plan; with ``wait_for_plan`` it does not answer before it has taken the policy).
 MAX_ATTEMPTS = 4
 
 
@@ -283,7 +284,9 @@ class RosTrialRunner:
                                        "expected sim time 0")
                 break
             self.client.spin_for(0.3)       # e.g. "no joint state received yet": retry
-        procs.start("controller", {**sim_time, "dt": repr(s.dt), "torque_at_midstep":
+        # wait_for_plan: the sim's t = 0 state is answered only once the policy is taken
+        procs.start("controller", {**sim_time, "dt": repr(s.dt), "wait_for_plan": "true",
+                                   "torque_at_midstep":
                                    "true" if s.aac["torque_at_midstep"] else "false"})
 
     def close(self) -> None:

@@ -42,6 +42,10 @@ and the callback time (to after the publish) are kept in ring buffers; medians a
 ``/diagnostics`` (``compute_*_us``, ``callback_*_us``). No callback exception ends the node:
 one in the state callback is a fault (``internal_error``), one elsewhere is logged.
 
+With ``wait_for_plan`` the controller sends nothing until its first plan is taken (states
+before it are counted as ``waiting_states``), as a ros2_control forward controller sends nothing
+before its first command.
+
 Parameters that can change at run time: ``effort_scale``, ``state_timeout``. All others are
 read at start-up (``ros2 param set`` refuses them with the reason).
 """
@@ -115,6 +119,10 @@ class Controller(Node):
                           "of the ZOH model (q + dt/2 v + dt^2/8 u, v + dt/2 u) instead of the "
                           "measured one: the held torque then gives the mean acceleration u "
                           "to O(dt^2)")
+        self.wait_for_plan = declare(self, "wait_for_plan", False, "send no command until the "
+                                     "first plan has been taken (the sim or robot applies its "
+                                     "own idle action meanwhile); lockstep studies use it so "
+                                     "the plan starts at t = 0 whatever arrives first")
         effort_scale = declare(self, "effort_scale", 1.0, "fraction (0, 1] of the URDF effort "
                                "limits the commands are saturated at", check=unit_fraction,
                                on_change=self._set_effort_scale)
@@ -203,6 +211,7 @@ class Controller(Node):
         self._callback_ns = np.zeros(RING, dtype=np.int64)  # ... -> published
         self.ticks = 0
         self.unanswered = 0   # states that got no command (faults)
+        self.waiting_states = 0  # states not answered before the first plan (wait_for_plan)
         self.plan_id = -1
         self.fault = False    # watchdog: no joint states
         self._ticks_at_check = 0
@@ -275,6 +284,9 @@ class Controller(Node):
             problem = self.safe.offer_policy(policy)
             if problem:
                 self._report_policy_rejected(problem)
+            elif self.wait_for_plan and not policy.is_cancel:
+                self.wait_for_plan = False
+                self.get_logger().info(f"plan {policy.plan_id} taken: commanding from now on")
 
     def _report_policy_rejected(self, problem: str) -> None:
         self.get_logger().error(f"rejected policy: {problem}")
@@ -295,6 +307,9 @@ class Controller(Node):
                 return
             if self._parsed:
                 self._take_parsed()
+            if self.wait_for_plan:  # no command before the first plan (parameter)
+                self.waiting_states += 1
+                return
             t_ns = dec.stamp_ns
             safe = self.safe
             tau = safe.command(t_ns, self._q, self._v)
@@ -412,6 +427,8 @@ class Controller(Node):
         elif safe.fault:
             level, message = ERROR, (f"fault: {safe.fault}: {safe.fault_text}; no command for "
                                      "untrusted states")
+        elif self.wait_for_plan:
+            level, message = OK, "waiting for the first plan (wait_for_plan): no commands"
         elif self.ticks == 0:
             level, message = WARN, "idle: waiting for joint states"
         else:
@@ -425,7 +442,8 @@ class Controller(Node):
             "fault": "no_joint_states" if self.fault else safe.fault,
             "last_fault": safe.last_fault, "last_fault_stamp_ns": safe.last_fault_stamp_ns,
             "faults": safe.faults,
-            "unanswered_states": self.unanswered, "rejected_states": safe.rejected_states,
+            "unanswered_states": self.unanswered, "waiting_states": self.waiting_states,
+            "rejected_states": safe.rejected_states,
             "republished_states": safe.repeated_states, "bad_states": self._state.bad,
             "saturation_count": self.torque.saturation_count,
             "saturated_last": self.torque.saturated_last,
