@@ -14,6 +14,8 @@ sim_arm:
     joint_limit_stop: true
     lockstep_max_rate: 0.0    # lockstep ticks per wall second at most (0 = as fast as possible)
     lockstep_timeout: 0.2     # s (wall): re-publish the state if its command has not arrived
+    lockstep_recorder_window: 200   # steps ahead of what a running recorder has written (0 = do not wait)
+    lockstep_recorder_timeout: 5.0  # s (wall): step on without a recorder that stopped advancing
     command_timeout: 0.05     # s, realtime: safe action (gravity compensation + damping) after this
     safe_damping: 10.0        # 1/s, realtime safe action tau = g(q) - d M(q) v
     joint_states_topic: /joint_states

@@ -67,6 +67,14 @@ CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                        reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
 
+#: The recorder's progress (``rosgraph_msgs/Clock``): the stamp up to which it has written
+#: ``/clock`` and ``/joint_states``. A lockstep ``sim_arm`` steps at most
+#: ``lockstep_recorder_window`` steps ahead of it (back-pressure: nothing is lost).
+RECORDER_PROGRESS_TOPIC = "/aac/recorder/progress"
+PROGRESS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+
 OK, WARN, ERROR, STALE = (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR,
                           DiagnosticStatus.STALE)
 

@@ -64,7 +64,8 @@ from rcl_interfaces.msg import ParameterDescriptor
 from aac_ros.bag import schema
 from aac_ros.bag.writer import LOST_KEY, LOST_TOTAL_KEY, BagWriter, header_stamp_ns
 from aac_ros.errors import UserError
-from aac_ros.nodes.common import (CLOCK_QOS, DIAG_QOS, GOAL_QOS, LATCHED_QOS, STATE_PUB_QOS,
+from aac_ros.nodes.common import (CLOCK_QOS, DIAG_QOS, GOAL_QOS, LATCHED_QOS, PROGRESS_QOS,
+                                  RECORDER_PROGRESS_TOPIC, STATE_PUB_QOS,
                                   declare_realtime_priority, run_node)
 from aac_ros.paths import config_path
 
@@ -150,6 +151,12 @@ CONTRACT_TOPICS: dict[str, tuple[str, QoSProfile]] = {
     "/aac/plan": ("trajectory_msgs/msg/JointTrajectory", LATCHED_QOS),
     "/diagnostics": ("diagnostic_msgs/msg/DiagnosticArray", DIAG_QOS),
 }
+#: The lockstep topics whose written stamps make the recorder's progress
+#: (:data:`~aac_ros.nodes.common.RECORDER_PROGRESS_TOPIC`): the newest stamp written on each,
+#: the smaller of the two, is published every :data:`PROGRESS_EVERY` messages and on a timer.
+LOCKSTEP_TOPICS = ("/clock", "/joint_states")
+PROGRESS_EVERY = 16
+PROGRESS_PERIOD_S = 0.02
 #: Longest time (s) an old subscription is kept next to its QoS-adapted replacement.
 SWAP_MAX_S = 5.0
 
@@ -281,6 +288,8 @@ class _Topic:
         self.rmw_lost = 0
         self.gaps = PeriodGaps()
         self.foreign_types: set[str] = set()
+        self.paces = name in LOCKSTEP_TOPICS  # its written stamps make the progress
+        self.newest = -1                      # newest stamp written (ns), -1 = none yet
 
     @property
     def lost(self) -> int:
@@ -345,6 +354,21 @@ class Recorder(Node):
                     self._subscribe(topic, type_name, QoSProfile(
                         history=HistoryPolicy.KEEP_LAST, depth=self._depth,
                         reliability=offered.reliability, durability=offered.durability))
+            self._pacing = [r for r in self._recording.values() if r.paces]
+            self._progress_pub = self._progress_timer = None
+            self._progress_sent = -1
+            self._progress_msgs = 0
+            if self._pacing:
+                from rosgraph_msgs.msg import Clock as ClockMsg
+
+                from aac_ros.cdr import ClockEncoder
+
+                self._progress_enc = ClockEncoder()
+                self._progress_pub = self.create_publisher(ClockMsg, RECORDER_PROGRESS_TOPIC,
+                                                           PROGRESS_QOS)
+                self._progress_timer = self.create_timer(PROGRESS_PERIOD_S,
+                                                         self.publish_progress,
+                                                         clock=self._steady)
             self.poll_graph()
         except BaseException:
             self.writer.close()
@@ -369,6 +393,8 @@ class Recorder(Node):
     def selected(self, topic: str) -> bool:
         """Whether a topic is to be recorded (include/exclude patterns, hidden topics)."""
         if not self._include_hidden and any(part.startswith("_") for part in topic.split("/")):
+            return False
+        if topic == RECORDER_PROGRESS_TOPIC:  # its own handshake with sim_arm
             return False
         if self._include and not any(r.fullmatch(topic) for r in self._include):
             return False
@@ -465,6 +491,12 @@ class Recorder(Node):
                 write(rec.name, data, t, stamp if stamp is not None and rec.header_first else t)
             except UserError as exc:  # e.g. a full disk: the bag is closed, stop recording
                 self._stop_on_fault(exc)
+                return
+            if rec.paces and stamp is not None:
+                rec.newest = stamp
+                self._progress_msgs += 1
+                if self._progress_msgs % PROGRESS_EVERY == 0:
+                    self.publish_progress()
 
         def on_lost(info: Any) -> None:
             rec.rmw_lost += int(info.total_count_change)
@@ -496,6 +528,18 @@ class Recorder(Node):
             offered = [rec.qos]
         self.writer.add_topic(rec.name, rec.type_name, offered)
         rec.registered = True
+
+    def publish_progress(self) -> None:
+        """Publish the stamp up to which the lockstep topics are written (when it changed)."""
+        if self._progress_pub is None or self.fault is not None:
+            return
+        newest = [r.newest for r in self._pacing if r.newest >= 0]
+        if not newest:
+            return
+        t_ns = min(newest)
+        if t_ns != self._progress_sent:
+            self._progress_sent = t_ns
+            self._progress_pub.publish(self._progress_enc.payload(t_ns))
 
     # -- diagnostics ------------------------------------------------------------------------
     def losses(self) -> dict[str, int]:

@@ -17,6 +17,12 @@ Modes (parameter ``mode``):
     wall time, so a run is deterministic for a ``seed``. If no matching command arrives within
     ``lockstep_timeout`` (wall, steady clock) the same state is re-published (counted as
     ``republished``) — this is also how the loop starts once the controller has connected.
+    **Back-pressure from the recorder:** while a recorder runs, the loop steps at most
+    ``lockstep_recorder_window`` steps ahead of what it has written (its progress on
+    :data:`~aac_ros.nodes.common.RECORDER_PROGRESS_TOPIC`), so a slow recorder slows the loop
+    and its bag misses nothing. A recorder that has not advanced for
+    ``lockstep_recorder_timeout`` is left behind with a warning (its bag then counts the
+    loss) and waited for again once it has caught up.
 ``realtime``
     A 1 kHz steady-clock loop in its own thread on absolute deadlines (:class:`_FixedRateLoop`;
     this node then uses neither sim time nor ``/clock``; stamps
@@ -55,6 +61,7 @@ read-only: restart the node to change them (:func:`aac_ros.nodes.common.declare`
 """
 from __future__ import annotations
 
+import struct
 import threading
 import time
 from typing import Any
@@ -68,10 +75,11 @@ from std_msgs.msg import Float64MultiArray
 
 from aac_ros.cdr import ClockEncoder, Float64ArrayDecoder, JointStateEncoder
 from aac_ros.errors import UserError
-from aac_ros.nodes.common import (ERROR, OK, STATE_PUB_QOS, STATE_QOS, WARN, Diagnostics, declare,
-                                  declare_cpu_affinity, declare_realtime_priority, load_model,
-                                  non_negative, one_of, positive, quiet_on_shutdown, run_node,
-                                  set_attribute, stamp_key_ns, steady_clock, topic_name)
+from aac_ros.nodes.common import (ERROR, OK, PROGRESS_QOS, RECORDER_PROGRESS_TOPIC, STATE_PUB_QOS,
+                                  STATE_QOS, WARN, Diagnostics, declare, declare_cpu_affinity,
+                                  declare_realtime_priority, load_model, non_negative, one_of,
+                                  positive, quiet_on_shutdown, run_node, set_attribute,
+                                  stamp_key_ns, steady_clock, topic_name)
 
 
 LATENCY_RING = 4096  # realtime: state → command latencies kept for the statistics
@@ -112,6 +120,14 @@ class SimArm(Node):
                            "dynamics are unchanged", check=non_negative,
                            on_change=self._set_max_rate)
         self._set_max_rate(max_rate)
+        window = declare(self, "lockstep_recorder_window", 200, "lockstep: step at most this "
+                         "many steps ahead of what a running recorder has written (back-"
+                         "pressure: a slow recorder slows the loop and loses nothing); "
+                         "0 = do not wait for a recorder", check=non_negative)
+        self.recorder_timeout = declare(self, "lockstep_recorder_timeout", 5.0, "lockstep: "
+                                        "stop waiting for a recorder whose progress has not "
+                                        "advanced for this long (wall), s; waiting resumes "
+                                        "when it has caught up", check=positive)
         self.command_timeout = declare(self, "command_timeout", 0.05, "realtime: apply the safe "
                                        "action after this long without a fresh command, s",
                                        check=positive, on_change=self._set_command_timeout)
@@ -155,6 +171,14 @@ class SimArm(Node):
         self._js = JointStateEncoder(js)
         self._clock_enc = ClockEncoder()  # (not _clock: rclpy.Node keeps its clock there)
         self._waiting_key = -1
+        # lockstep back-pressure from the recorder (RECORDER_PROGRESS_TOPIC)
+        self._window_ns = int(window) * int(round(self.dt * 1e9))
+        self._recorded_ns = -1          # the recorder's progress, -1 = none heard
+        self._recorder_hold_since = 0.0  # wall time the loop began to wait, 0 = not waiting
+        self._recorder_ignored = False   # timed out: not waited for until it catches up
+        self.recorder_waits = 0
+        self.recorder_wait_s = 0.0
+        self.recorder_timeouts = 0
 
         # Counters for /diagnostics.
         self.ticks = 0
@@ -198,6 +222,12 @@ class SimArm(Node):
             self._timer = self.create_timer(self.lockstep_timeout,
                                             quiet_on_shutdown(self, self._lockstep_watchdog),
                                             clock=self._steady)
+            if self._window_ns:
+                self.create_subscription(Clock, RECORDER_PROGRESS_TOPIC,
+                                         quiet_on_shutdown(self, self._on_recorder_progress),
+                                         PROGRESS_QOS, raw=True)
+                self._hold_timer = self.create_timer(
+                    0.05, quiet_on_shutdown(self, self._check_recorder_hold), clock=self._steady)
             self._publish_state()
         else:
             if self.get_parameter("use_sim_time").value:
@@ -272,13 +302,68 @@ class SimArm(Node):
             self._publish_diagnostics()
         if self.mode == "lockstep":
             self._waiting_key = -1
-            if not self._step():
+            if self._window_ns and self._t_ns - self._recorded_ns >= self._window_ns \
+                    and self._recorded_ns >= 0 and not self._recorder_ignored:
+                self._hold_for_recorder()  # the step is taken when the recorder catches up
                 return
-            self._t_ns += self._dt_ns
-            self.ticks += 1
-            if self._pace_ns:
-                self._pace()
-            self._publish_state()
+            self._lockstep_advance()
+
+    def _lockstep_advance(self) -> None:
+        """Lockstep: one step with the held command, then publish the next state."""
+        if not self._step():
+            return
+        self._t_ns += self._dt_ns
+        self.ticks += 1
+        if self._pace_ns:
+            self._pace()
+        self._publish_state()
+
+    # ---- lockstep back-pressure from the recorder -------------------------------------------
+    def _on_recorder_progress(self, raw: bytes) -> None:
+        """The recorder has written ``/clock`` and ``/joint_states`` up to this stamp."""
+        if len(raw) < 12:
+            return
+        sec, nsec = struct.unpack_from("<iI" if raw[1] == 0x01 else ">iI", raw, 4)
+        self._recorded_ns = sec * 1_000_000_000 + nsec
+        if self._recorder_ignored and self._t_ns - self._recorded_ns < self._window_ns:
+            self._recorder_ignored = False  # caught up: wait for it again
+        if self._recorder_hold_since and self._t_ns - self._recorded_ns < self._window_ns:
+            self._release_recorder_hold()
+
+    def _hold_for_recorder(self) -> None:
+        """The recorder is a window behind: wait (it is not waited for if it has gone)."""
+        if self._progress_publishers() == 0:
+            self._recorded_ns = -1  # no recorder any more
+            self._lockstep_advance()
+            return
+        self.recorder_waits += 1
+        self._recorder_hold_since = time.monotonic()
+
+    def _release_recorder_hold(self) -> None:
+        self.recorder_wait_s += time.monotonic() - self._recorder_hold_since
+        self._recorder_hold_since = 0.0
+        self._lockstep_advance()
+
+    def _check_recorder_hold(self) -> None:
+        """Timer: stop waiting for a recorder that has gone or stopped advancing."""
+        if not self._recorder_hold_since:
+            return
+        waited = time.monotonic() - self._recorder_hold_since
+        if self._progress_publishers() == 0:
+            self._recorded_ns = -1
+        elif waited < self.recorder_timeout:
+            return
+        else:
+            self.recorder_timeouts += 1
+            self._recorder_ignored = True
+            self.get_logger().warning(
+                f"lockstep: the recorder has not advanced for {waited:.1f} s "
+                f"({(self._t_ns - self._recorded_ns) / self._dt_ns:.0f} steps behind): "
+                "stepping on without it until it catches up (its bag may miss messages)")
+        self._release_recorder_hold()
+
+    def _progress_publishers(self) -> int:
+        return self.count_publishers(RECORDER_PROGRESS_TOPIC)
 
     def _apply_command(self, tau: np.ndarray) -> None:
         """Take a finite command: clipped to the effort limits into the held torque."""
@@ -332,6 +417,9 @@ class SimArm(Node):
             self._timer.join(1.0)
 
     def _lockstep_watchdog(self) -> None:
+        if self._recorder_hold_since:  # waiting for the recorder, not for a command
+            self._steps_seen = self.ticks
+            return
         if self.ticks == self._steps_seen:  # no step since the last check: re-publish
             self.republished += 1
             self._publish_state()
@@ -421,6 +509,8 @@ class SimArm(Node):
             "mode": self.mode, "sim_time": self._t_ns * 1e-9 if self.mode == "lockstep"
             else self.sim.t, "ticks": self.ticks, "rate_hz": rate,
             "republished": self.republished, "stale_commands": self.stale_commands,
+            "recorder_waits": self.recorder_waits, "recorder_wait_s": self.recorder_wait_s,
+            "recorder_timeouts": self.recorder_timeouts,
             "bad_commands": self.bad_commands, "nonfinite_commands": self.nonfinite_commands,
             "clipped_commands": self.clipped_commands, "reason": reason,
             "late_commands": self.late_commands,
