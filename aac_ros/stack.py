@@ -404,6 +404,13 @@ def demo_main(argv: Sequence[str] | None = None) -> int:
                   f"states): {rec.error}", file=sys.stderr)
             code = code or 1
     report_losses("aac-ros demo", bag)
+    try:  # pictures of the run next to the bag (aac-ros bag plot); never fails the demo
+        from aac_ros.bag.plot import plot_bag
+
+        print(f"aac-ros demo: plots {plot_bag(bag, out / 'plots').out / 'index.html'}")
+    except Exception as exc:  # noqa: BLE001
+        print(f"aac-ros demo: warning: no plots: {' '.join(str(exc).split())[:300]}",
+              file=sys.stderr)
     print(f"aac-ros demo: bag {bag}; node logs in {out / 'logs'}")
     return code
 
