@@ -18,6 +18,7 @@ import math
 import os
 import signal
 import sys
+import time
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
@@ -174,6 +175,52 @@ class JointStateView:
 # --------------------------------------------------------------------------------------------
 # Diagnostics
 # --------------------------------------------------------------------------------------------
+
+#: How long (s) a node looks for another stack's publisher at start-up
+#: (:func:`refuse_second_stack`; DDS discovery on one host takes ~0.3 s).
+DISCOVERY_WAIT_S = 1.0
+
+
+def refuse_second_stack(node: Node, topic: str, msg_type: type, what: str, *,
+                        alive: Callable[[], bool] | None = None,
+                        wait_s: float = DISCOVERY_WAIT_S) -> None:
+    """Refuse to start beside a running stack in the same ROS domain.
+
+    Waits up to ``wait_s`` for a publisher of ``topic`` to be discovered. If there is one,
+    it is running when a message of it arrives within ``2 wait_s`` (or when ``alive()``
+    says so); a publisher that sends nothing is a process that died (its DDS lease lasts
+    ~20 s) and does not count.
+
+    Raises
+    ------
+    UserError
+        One line naming the topic, the other nodes and what to do (another
+        ``ROS_DOMAIN_ID``, or a namespace/remapping of the stack's topics).
+    """
+    from rclpy.wait_for_message import wait_for_message
+
+    name = node.resolve_topic_name(topic)
+    end = time.monotonic() + wait_s
+    while node.count_publishers(name) == 0:
+        if time.monotonic() > end:
+            return
+        time.sleep(0.02)
+    if alive is not None:
+        running = alive()
+    else:
+        running, _ = wait_for_message(msg_type, node, name, qos_profile=STATE_QOS,
+                                      time_to_wait=2 * wait_s)
+    if not running:
+        node.get_logger().info(f"{name} has a publisher that sends nothing (a stopped "
+                               "process?): starting")
+        return
+    who = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                  for i in node.get_publishers_info_by_topic(name)})
+    domain = os.environ.get("ROS_DOMAIN_ID", "0") or "0"
+    raise UserError(f"another {what} is running in ROS_DOMAIN_ID={domain} "
+                    f"({', '.join(who)} publishes {name}); stop it, use another ROS_DOMAIN_ID, "
+                    f"or remap this stack's topics (e.g. -r {name}:=/arm2{name})")
+
 
 class Diagnostics:
     """Publishes ``DiagnosticArray`` messages on ``/diagnostics`` for one node.

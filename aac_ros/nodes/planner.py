@@ -107,10 +107,11 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from aac_ros.core.goal import (Goal, GoalRejected, hand_goal_posture, validate_clock, validate_goal,
                               validate_state)
 from aac_ros.errors import UserError
-from aac_ros.nodes.common import (ERROR, GOAL_QOS, LATCHED_QOS, OK, STATE_QOS, WARN, ClockCheck,
-                                  Diagnostics, JointStateView, LatestMessage, OnDemandSimTime, declare,
-                                  load_model, non_negative, positive, run_node, set_attribute,
-                                  set_stamp_ns, stamp_to_ns, steady_clock, topic_name)
+from aac_ros.nodes.common import (DIAG_QOS, ERROR, GOAL_QOS, LATCHED_QOS, OK, STATE_QOS, WARN,
+                                  ClockCheck, Diagnostics, JointStateView, LatestMessage,
+                                  OnDemandSimTime, declare, load_model, non_negative, positive,
+                                  refuse_second_stack, run_node, set_attribute, set_stamp_ns,
+                                  stamp_to_ns, steady_clock, topic_name)
 
 ACK_NAME = "aac_ros/planner/goal"
 SLOW_SOLVE_S = 0.02  #: a goal for "now" solved slower than this starts when published
@@ -230,6 +231,9 @@ class Planner(Node):
         self._clock_ns = -1                  # the ROS clock when last read (back = restart)
         self._latched_plan = False           # a plan (not a cancel) is latched on the topics
 
+        # one planner per policy topic: another one running in the domain is refused
+        refuse_second_stack(self, policy_topic, Float64MultiArray, "planner",
+                            alive=lambda: _planner_alive(self))
         # numba compiles (or loads from its cache) the reach-problem kernels in a thread (30-100 s
         # on a fresh install); until then goals are solved by the numpy sweep (same policy)
         self.get_logger().info("planning kernels compiling in the background (numpy sweep "
@@ -586,6 +590,20 @@ def _one_line(exc: BaseException) -> str:
     """An exception as one line of text: its type and message."""
     text = " ".join(str(exc).split())
     return f"{type(exc).__name__}: {text}"[:400] if text else type(exc).__name__
+
+def _planner_alive(node: Node, wait_s: float = 2.5) -> bool:
+    """Whether another planner publishes its status on ``/diagnostics`` within ``wait_s``."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.wait_for_message import wait_for_message
+
+    end = time.monotonic() + wait_s
+    while (left := end - time.monotonic()) > 0:
+        ok, msg = wait_for_message(DiagnosticArray, node, "/diagnostics", qos_profile=DIAG_QOS,
+                                   time_to_wait=left)
+        if ok and any(st.name.startswith("aac_ros/planner") for st in msg.status):
+            return True
+    return False
+
 
 def main(args: list[str] | None = None) -> int:
     """Run the ``planner`` node."""

@@ -78,7 +78,8 @@ from aac_ros.errors import UserError
 from aac_ros.nodes.common import (ERROR, OK, PROGRESS_QOS, RECORDER_PROGRESS_TOPIC, STATE_PUB_QOS,
                                   STATE_QOS, WARN, Diagnostics, declare, declare_cpu_affinity,
                                   declare_realtime_priority, load_model, non_negative, one_of,
-                                  positive, quiet_on_shutdown, run_node, set_attribute,
+                                  positive, quiet_on_shutdown, refuse_second_stack, run_node,
+                                  set_attribute,
                                   stamp_key_ns, steady_clock, topic_name)
 
 
@@ -202,6 +203,8 @@ class SimArm(Node):
         self._last_command_tick = -1  # realtime: tick of the last valid command (on time or late)
         self._steps_seen = 0
 
+        # one arm per state topic: another sim (or robot driver) publishing it is refused
+        refuse_second_stack(self, state_topic, JointState, "sim_arm (or robot driver)")
         self._state_pub = self.create_publisher(JointState, state_topic, STATE_PUB_QOS)
         # commands are read from their CDR bytes (aac_ros.cdr; deserialiser as the fallback)
         self._cmd_decoder = Float64ArrayDecoder(n)
