@@ -4,7 +4,7 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = "aac_ros"
-EXECUTABLES = ("planner", "controller", "sim_arm", "recorder", "replay", "send_goal")
+EXECUTABLES = ("planner", "controller", "sim_arm", "recorder", "replay", "send_goal", "viz")
 
 setup(
     name=PACKAGE,

@@ -14,7 +14,7 @@ from typing import Callable, Sequence
 from aac_ros.errors import UserError
 from aac_ros.paths import ensure_ament_prefix
 
-NODES = ("planner", "controller", "sim_arm", "recorder", "replay", "send_goal")
+NODES = ("planner", "controller", "sim_arm", "recorder", "replay", "send_goal", "viz")
 
 # subcommand -> (module:function, one-line help). Nested groups use "group sub".
 COMMANDS: dict[str, tuple[str, str]] = {
