@@ -56,7 +56,7 @@ def test_bench_loop_json(tmp_path, ros_env):
     out = tmp_path / "loop.json"
     r = run_cli("bench", "loop", "--lockstep-seconds", "2", "--realtime-seconds", "3",
                 "--goals", "3", "--json", str(out), "--log-dir", str(tmp_path / "run"),
-                env=ros_env, timeout=420)
+                "--no-compile-time", env=ros_env, timeout=420)
     assert r.returncode == 0, r.stderr[-4000:]
     assert "bench loop: lockstep" in r.stderr  # progress on stderr, JSON on stdout
     res = json.loads(out.read_text())
@@ -70,6 +70,10 @@ def test_bench_loop_json(tmp_path, ros_env):
     assert res["realtime_counts"]["ticks"] > 500
     assert 0 < res["realtime_latency_median_s"] <= res["realtime_latency_p99_s"]
     assert res["plan_goals_answered"] == 3
+    # a planner started with no numba cache plans at once, with the numpy sweep
+    assert res["planner_ready_cold_s"] > 0 and res["planner_ready_cold_solver"] == "numpy"
+    assert res["planner_ready_warm_s"] > 0 and res["planner_ready_warm_solver"] in ("numba",
+                                                                                    "numpy")
     assert 0 < res["planner_reported_solve_median_s"] < res["plan_latency_median_s"] * 1.5 + 1
     assert 0 < res["controller_tick_median_s"] <= res["controller_tick_p99_s"]
     assert res["controller_tick_median_s"] <= res["controller_callback_median_s"]  # + publish

@@ -694,6 +694,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--goals", type=int, default=20, help="goals for the planner latency")
     ap.add_argument("--flight", type=float, default=1.0, help="goal time of each goal, s")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-compile-time", action="store_true",
+                    help="do not wait for a cold planner's kernels to finish compiling "
+                         "(planner_kernels_compile_cold_s; 30-100 s on a fresh install)")
     ap.add_argument("--log-dir", default=None, help="node logs and the bag (default: a temp dir)")
     ap.add_argument("--startup-timeout", type=float, default=180.0,
                     help="s to wait for the nodes (the planner compiles numba kernels once)")
@@ -724,9 +727,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         "realtime_on_time_fraction": "sim_arm /diagnostics: answered_within_dt / ticks",
         "realtime_latency": "sim_arm /diagnostics: state publish -> matching command received",
         "plan_latency": "probe: goal publish -> /aac/policy receipt",
+        "planner_ready_{cold,warm}_s": "planner process start -> first /aac/policy (a goal "
+                                       "sent every 0.25 s; cold = empty NUMBA_CACHE_DIR)",
         "relay_*": "the same runs with aac_ros.bench.relay (zero command per state, stamp key "
                    "copied, nothing else) in the controller's place; *_vs_relay = controller / "
                    "relay"}
+
+    # ---- phase 0: how soon a freshly started planner plans (cold and warm numba cache) -----
+    for cache in ("cold", "warm"):
+        result.update(_planner_ready_phase(args, log_dir, env, model, cold=cache == "cold"))
 
     # ---- phase 1 + 2: lockstep -----------------------------------------------------------
     progress(f"bench loop: lockstep stack (sim_arm + controller + recorder + planner), logs {log_dir}")
@@ -870,6 +879,68 @@ def main(argv: Sequence[str] | None = None) -> int:
     result["versions"] = versions(("rosbags",))
     write_json(result, args.json)
     return 0
+
+
+def _planner_ready_phase(args: Any, log_dir: Path, env: Mapping[str, str], model: Any, *,
+                         cold: bool) -> dict[str, Any]:
+    """Start a planner (beside a lockstep sim that holds still) and send it a goal every
+    0.25 s from its start: the time to the first policy, ``planner_ready_{cold,warm}_s``.
+
+    ``cold``: an empty ``NUMBA_CACHE_DIR``, as on a fresh install (the planner then plans
+    with the numpy sweep while its kernels compile in the background).
+    """
+    import re
+
+    from aac_ros.bench.common import progress
+
+    tag = "cold" if cold else "warm"
+    penv = dict(env)
+    if cold:
+        penv["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(prefix="aac_ros_numba_cold_")
+    progress(f"bench loop: planner start-up, {tag} numba cache")
+    probe = Probe("aac_bench_ready_probe", joint_states=False, commands=False, policies=True)
+    procs: list[NodeProcess] = []
+    out: dict[str, Any] = {}
+    try:
+        procs.append(NodeProcess("sim_arm", {"mode": "lockstep"}, log_dir=log_dir, env=env,
+                                 label=f"sim_arm.ready_{tag}"))
+        if not _wait_diag(probe, "sim_arm", args.startup_timeout):
+            raise RuntimeError("sim_arm did not start")
+        target = _random_goal(model, np.random.default_rng(args.seed), args.flight)
+        t0 = time.perf_counter()
+        procs.append(NodeProcess("planner", {"use_sim_time": True}, log_dir=log_dir, env=penv,
+                                 label=f"planner.ready_{tag}"))
+        i, got = 0, None
+        end = t0 + args.startup_timeout
+        while got is None and time.perf_counter() < end and procs[-1].alive():
+            if probe.goal_pub.get_subscription_count() > 0:
+                probe.send_goal(model.joint_names, [target], [args.flight],
+                                goal_id=f"ready-{tag}-{i}")
+                i += 1
+            got = probe.wait_for(lambda: probe.policies[0] if probe.policies else None, 0.25,
+                                 poll=0.002)
+        if got is None:
+            raise RuntimeError(f"the planner ({tag} cache) planned no goal within "
+                               f"{args.startup_timeout:g} s")
+        out[f"planner_ready_{tag}_s"] = got.wall - t0
+        ack = probe.wait_status(lambda st: st.values.get("goal_id", "").startswith(
+            f"ready-{tag}") and st.values.get("result") == "accepted", 5.0)
+        out[f"planner_ready_{tag}_solver"] = ack.values.get("solver") if ack else None
+        if cold and not args.no_compile_time:  # the kernels compile on in the background
+            seen = probe.wait_for(lambda: re.search(r"planning kernels ready after ([0-9.]+) s",
+                                                    procs[-1].stderr()), args.startup_timeout)
+            out["planner_kernels_compile_cold_s"] = float(seen.group(1)) if seen else None
+        progress(f"bench loop: planner ({tag} cache) planned its first goal "
+                 f"{out[f'planner_ready_{tag}_s']:.2f} s after its start "
+                 f"(solver {out[f'planner_ready_{tag}_solver']})")
+    finally:
+        stop_all(reversed(procs))
+        probe.close()
+        if cold:
+            import shutil
+
+            shutil.rmtree(penv["NUMBA_CACHE_DIR"], ignore_errors=True)
+    return out
 
 
 def _ratio(value: float | None, floor: float | None) -> float | None:
