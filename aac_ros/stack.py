@@ -169,6 +169,10 @@ def _up_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--no-record", action="store_true", help="do not start the recorder")
     p.add_argument("--noise", type=float, help="sim_arm noise_c (default: config/sim_arm.yaml)")
     p.add_argument("--seed", type=int, help="sim_arm seed")
+    p.add_argument("--namespace", default="", metavar="NS",
+                   help="run this stack under a namespace (node names and every stack topic, "
+                        "/clock too: /NS/joint_states, ...), beside another stack in the "
+                        "same ROS domain")
     p.add_argument("--rate", type=float, default=1000.0,
                    help="lockstep: ticks per wall second at most (1000 = about real time, "
                         "0 = as fast as possible)")
@@ -187,17 +191,36 @@ def _extra(ns: argparse.Namespace) -> dict[str, list[str]]:
     return {"sim_arm": sim} if sim else {}
 
 
+def _namespaced(extra: dict[str, list[str]], namespace: str, record: bool) -> str:
+    """Add the remaps of ``namespace`` to every node's arguments (in place); the normalised
+    namespace. The recorder then records only this stack's topics (and the shared ones)."""
+    from aac_ros.topics import namespace_remaps, normalize_namespace
+
+    try:
+        nsp = normalize_namespace(namespace)
+    except ValueError as exc:
+        raise UserError(f"--namespace: {exc}") from None
+    remaps = namespace_remaps(nsp)
+    if remaps:
+        for name in ("sim_arm", "controller", "planner") + (("recorder",) if record else ()):
+            extra[name] = remaps + extra.get(name, [])
+        if record:
+            extra["recorder"] += ["-p", f"topics:=['{nsp}/.*', '/diagnostics', '/rosout']"]
+    return nsp
+
+
 def up_main(argv: Sequence[str] | None = None) -> int:
     """``aac-ros up``: run the stack until Ctrl-C / SIGTERM."""
     ns = _up_parser("aac-ros up").parse_args(argv)
     out = ns.out or _default_out("aac_ros_run")
     extra = _extra(ns)
+    nsp = _namespaced(extra, ns.namespace, not ns.no_record)
     if ns.mode == "lockstep" and ns.rate > 0:
         extra.setdefault("sim_arm", []).extend(["-p", f"lockstep_max_rate:={float(ns.rate)}"])
     stack = Stack(out, ns.mode, record=not ns.no_record, extra=extra)
     stop = _Stop()
-    print(f"aac-ros up: {ns.mode} stack, ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')}, "
-          f"run directory {out}", flush=True)
+    print(f"aac-ros up: {ns.mode} stack, ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')}"
+          f"{f', namespace {nsp}' if nsp else ''}, run directory {out}", flush=True)
     code = 0
     try:
         stack.start()
@@ -361,9 +384,8 @@ def demo_main(argv: Sequence[str] | None = None) -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     out = ns.out or _default_out("aac_ros_demo")
     extra = _extra(ns)
-    # The summary comes from the bag, so the recorder must keep up: /clock (it duplicates the
-    # joint-state stamps) is not recorded and the lockstep loop is paced (--rate).
-    extra["recorder"] = ["-p", "exclude:=['/clock']"]
+    # The summary comes from the bag: the recorder keeps up (lockstep back-pressure, sim_arm's
+    # lockstep_recorder_window), and the loop is paced (--rate) to about half real time.
     if ns.rate > 0:
         extra.setdefault("sim_arm", []).extend(["-p", f"lockstep_max_rate:={float(ns.rate)}"])
     stack = Stack(out, "lockstep", record=True, log_to_files=True, extra=extra,

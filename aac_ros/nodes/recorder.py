@@ -288,7 +288,7 @@ class _Topic:
         self.rmw_lost = 0
         self.gaps = PeriodGaps()
         self.foreign_types: set[str] = set()
-        self.paces = name in LOCKSTEP_TOPICS  # its written stamps make the progress
+        self.paces = False                    # its written stamps make the progress
         self.newest = -1                      # newest stamp written (ns), -1 = none yet
 
     @property
@@ -349,7 +349,13 @@ class Recorder(Node):
                             if p["diagnostics_period"] > 0 else None)
         self.get_logger().info(f"recording to {self.writer.path}")
         try:
-            for topic, (type_name, offered) in CONTRACT_TOPICS.items():
+            # names as remapped for this node (e.g. a namespaced stack: /arm2/joint_states)
+            self._contract_qos = {self.resolve_topic_name(t): qos
+                                  for t, (_, qos) in CONTRACT_TOPICS.items()}
+            self._lockstep_names = {self.resolve_topic_name(t) for t in LOCKSTEP_TOPICS}
+            self._progress_name = self.resolve_topic_name(RECORDER_PROGRESS_TOPIC)
+            for contract_name, (type_name, offered) in CONTRACT_TOPICS.items():
+                topic = self.resolve_topic_name(contract_name)
                 if self.selected(topic):
                     self._subscribe(topic, type_name, QoSProfile(
                         history=HistoryPolicy.KEEP_LAST, depth=self._depth,
@@ -394,7 +400,7 @@ class Recorder(Node):
         """Whether a topic is to be recorded (include/exclude patterns, hidden topics)."""
         if not self._include_hidden and any(part.startswith("_") for part in topic.split("/")):
             return False
-        if topic == RECORDER_PROGRESS_TOPIC:  # its own handshake with sim_arm
+        if topic == getattr(self, "_progress_name", RECORDER_PROGRESS_TOPIC):  # own handshake
             return False
         if self._include and not any(r.fullmatch(topic) for r in self._include):
             return False
@@ -407,6 +413,9 @@ class Recorder(Node):
             self._check_topic(rec)
         for topic, types in self.get_topic_names_and_types():
             if topic in self._recording or topic in self._skipped or not self.selected(topic):
+                continue
+            if self.resolve_topic_name(topic) != topic:  # remapped away (another stack's)
+                self._skipped.add(topic)
                 continue
             endpoints = self.get_publishers_info_by_topic(topic)
             if not endpoints or not types:
@@ -470,6 +479,7 @@ class Recorder(Node):
             return None
         rec = _Topic(topic, full, msg_class, qos, header_first or full == CLOCK_TYPE,
                      header_first)
+        rec.paces = topic in getattr(self, "_lockstep_names", ())
         rec.sub = self._create_subscription(rec, 0)
         self._recording[topic] = rec
         self.get_logger().info(f"recording {topic} [{full}] ({_qos_text(qos)})")
@@ -522,8 +532,8 @@ class Recorder(Node):
             endpoints = self._publishers_of(rec)
         if endpoints:
             offered: list[Any] = [e.qos_profile for e in endpoints]
-        elif rec.name in CONTRACT_TOPICS:
-            offered = [CONTRACT_TOPICS[rec.name][1]]
+        elif rec.name in self._contract_qos:
+            offered = [self._contract_qos[rec.name]]
         else:
             offered = [rec.qos]
         self.writer.add_topic(rec.name, rec.type_name, offered)

@@ -284,6 +284,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="task window (s) to wait after a move before sending the next goal")
     p.add_argument("--targets-file", help="target table (default config/flash_hogan.yaml)")
     p.add_argument("--urdf", default="", help="URDF for --target IK (default the human arm)")
+    p.add_argument("--namespace", default="", metavar="NS",
+                   help="the stack's namespace (aac-ros up --namespace NS): goals go to "
+                        "/NS/aac/goal, the posture is read from /NS/joint_states")
     return p
 
 
@@ -346,6 +349,15 @@ def main(args: Sequence[str] | None = None) -> int:
         print(f"send_goal: error: {exc}", file=sys.stderr)
         return 2
     ensure_ament_prefix()
+    if ns.namespace:
+        from aac_ros.topics import namespace_remaps
+
+        try:
+            remaps = namespace_remaps(ns.namespace)
+        except ValueError as exc:
+            print(f"send_goal: error: --namespace: {exc}", file=sys.stderr)
+            return 2
+        argv = argv + ["--ros-args", *remaps]  # (several --ros-args blocks are allowed)
     rclpy.init(args=argv)
     node = rclpy.create_node("send_goal")
     try:
@@ -373,7 +385,8 @@ def _run(node: Node, specs: list[GoalSpec], ns: argparse.Namespace) -> int:
             resolve(name)
     client = GoalClient(node, state_depth=1)  # only the latest posture and stamp are needed
     if not client.wait_for_planner(ns.timeout):
-        print(f"send_goal: error: no planner on /aac/goal after {ns.timeout:g} s", file=sys.stderr)
+        print(f"send_goal: error: no planner on {node.resolve_topic_name('/aac/goal')} after "
+              f"{ns.timeout:g} s", file=sys.stderr)
         return 2
     if ns.point is not None:
         start_ns = 0
