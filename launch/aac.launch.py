@@ -4,12 +4,15 @@
     ros2 launch aac_ros aac.launch.py mode:=realtime         # 1 kHz steady-clock sim, wall time
     ros2 launch aac_ros aac.launch.py record:=true bag_path:=reach_bag
     ros2 launch aac_ros aac.launch.py nodes:=controller,planner use_sim_time:=false  # real arm
+    ros2 launch aac_ros aac.launch.py namespace:=arm2        # a second stack beside the first
 
 Arguments: ``mode`` (lockstep | realtime), ``use_sim_time`` (auto = true in lockstep, false in
 realtime; passed to every node but sim_arm, which is the /clock source in lockstep),
 ``urdf_path`` ('' = the package's arm), ``record`` (start the recorder), ``bag_path``
 ('' = a time-stamped directory), ``nodes`` (comma-separated subset of
-sim_arm,controller,planner,recorder; default all but the recorder, which ``record`` adds).
+sim_arm,controller,planner,recorder; default all but the recorder, which ``record`` adds),
+``namespace`` ('' = none; else node names and every stack topic, ``/clock`` too, move under
+it, as ``aac-ros up --namespace``).
 Each node loads its installed parameter file ``share/aac_ros/config/<node>.yaml``; the
 arguments override it.
 """
@@ -29,6 +32,8 @@ ARGUMENTS = {  # name: (default, description)
     "bag_path": ("", "recorder bag directory ('' = aac_ros_<date-time> in the working directory)"),
     "nodes": ("sim_arm,controller,planner", "comma-separated nodes to start, of "
                                             + ",".join(NODES)),
+    "namespace": ("", "run the stack under this namespace (node names and every stack topic, "
+                      "/clock too), beside another stack in the same ROS domain"),
 }
 
 
@@ -63,6 +68,13 @@ def node_specs(values: dict[str, str], config_dir: str) -> list[dict]:
         names.append("recorder")
     urdf = values.get("urdf_path", "").strip()
     bag = values.get("bag_path", "").strip()
+    from aac_ros.topics import STACK_TOPICS, normalize_namespace
+
+    try:
+        ns = normalize_namespace(values.get("namespace", ""))
+    except ValueError as exc:
+        raise ValueError(f"launch argument namespace: {exc}") from None
+    remappings = [(t, ns + t) for t in STACK_TOPICS] if ns else []
     specs = []
     for name in NODES:  # a fixed order: the source of /clock and states first
         if name not in names:
@@ -76,12 +88,15 @@ def node_specs(values: dict[str, str], config_dir: str) -> list[dict]:
             overrides["urdf_path"] = urdf
         if bag and name == "recorder":
             overrides["bag_path"] = bag
+        if ns and name == "recorder":
+            overrides["topics"] = [f"{ns}/.*", "/diagnostics", "/rosout"]
         params: list = []
         param_file = os.path.join(config_dir, f"{name}.yaml")
         if os.path.isfile(param_file):
             params.append(param_file)
         params.append(overrides)
-        specs.append({"executable": name, "name": name, "parameters": params})
+        specs.append({"executable": name, "name": name, "parameters": params,
+                      "namespace": ns, "remappings": remappings})
     return specs
 
 
@@ -97,7 +112,8 @@ def _launch_setup(context, *args, **kwargs):  # noqa: ARG001 - OpaqueFunction si
     values = {name: context.launch_configurations.get(name, default)
               for name, (default, _) in ARGUMENTS.items()}
     return [Node(package=PACKAGE, executable=s["executable"], name=s["name"],
-                 parameters=s["parameters"], output="screen", emulate_tty=True)
+                 namespace=s["namespace"], parameters=s["parameters"],
+                 remappings=s["remappings"], output="screen", emulate_tty=True)
             for s in node_specs(values, _config_dir())]
 
 

@@ -74,7 +74,17 @@ def test_node_specs_follow_the_arguments(tmp_path):
                          str(tmp_path))
     assert [(s["name"], s["parameters"][-1]) for s in specs] == [
         ("controller", {"use_sim_time": False}), ("planner", {"use_sim_time": False})]
-    for bad in ({"mode": "fast"}, {"nodes": "sim_arm,gripper"}, {"use_sim_time": "maybe"}):
+    assert all(s["namespace"] == "" and s["remappings"] == [] for s in specs)
+
+    specs = m.node_specs({"namespace": "arm2", "record": "true"}, str(tmp_path))
+    from aac_ros.topics import STACK_TOPICS
+
+    for s in specs:
+        assert s["namespace"] == "/arm2"
+        assert dict(s["remappings"]) == {t: "/arm2" + t for t in STACK_TOPICS}
+    assert specs[-1]["parameters"][-1]["topics"] == ["/arm2/.*", "/diagnostics", "/rosout"]
+    for bad in ({"mode": "fast"}, {"nodes": "sim_arm,gripper"}, {"use_sim_time": "maybe"},
+                {"namespace": "9lives"}):
         with pytest.raises(ValueError) as exc:
             m.node_specs(bad, str(tmp_path))
         assert "\n" not in str(exc.value) and "launch argument" in str(exc.value)
