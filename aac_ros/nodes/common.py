@@ -676,7 +676,8 @@ class ClockCheck:
 
     * ``clock_without_sim_time`` — ``/clock`` is published but ``use_sim_time`` is false;
     * ``sim_time_without_clock`` — ``use_sim_time`` is true and nothing has published
-      ``/clock`` for ``grace`` s since start-up.
+      ``/clock`` for ``grace`` s since start-up (a ``/clock`` that was there and has gone is a
+      stopped sim, not a mismatch: no warning).
 
     Parameters
     ----------
@@ -697,6 +698,8 @@ class ClockCheck:
         self._steady = steady_clock()
         self._start_ns = self._steady.now().nanoseconds
         self.warned: dict[str, str] = {}  # reason -> text, once each
+        self._clock_topic = node.resolve_topic_name("/clock")  # as remapped (a namespace)
+        self._clock_seen = False  # a /clock publisher that stops later is a stopped sim
         self._timer = node.create_timer(period, quiet_on_shutdown(node, self.check),
                                         clock=self._steady)
 
@@ -706,14 +709,15 @@ class ClockCheck:
 
     def problem(self) -> tuple[str, str] | None:
         """``(reason, text)`` if the time source does not match the graph now, else None."""
-        publishers = self._node.count_publishers("/clock")
+        publishers = self._node.count_publishers(self._clock_topic)
+        self._clock_seen = self._clock_seen or publishers > 0
         if not self.sim_time and publishers > 0:
             return self.REASON_CLOCK, (
                 f"/clock is published ({publishers} publisher(s), e.g. a lockstep sim_arm) but "
                 "this node runs on wall time: start it with use_sim_time:=true (or run the sim "
                 "in realtime mode)")
         waited = (self._steady.now().nanoseconds - self._start_ns) * 1e-9
-        if self.sim_time and publishers == 0 and waited >= self._grace:
+        if self.sim_time and publishers == 0 and waited >= self._grace and not self._clock_seen:
             return self.REASON_NO_CLOCK, (
                 f"use_sim_time is true but nothing has published /clock for {waited:.0f} s: "
                 "its clock stands at 0; start the sim in lockstep mode, or this node with "
@@ -729,7 +733,8 @@ class ClockCheck:
         self.warned[reason] = text
         self._node.get_logger().warning(text)
         self._diag.publish(WARN, text, {"reason": reason, "use_sim_time": self.sim_time,
-                                        "clock_publishers": self._node.count_publishers("/clock")},
+                                        "clock_publishers": self._node.count_publishers(
+                                            self._clock_topic)},
                            suffix="time_source")
 
     def destroy(self) -> None:
