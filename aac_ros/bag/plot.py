@@ -1,12 +1,13 @@
-"""``aac-ros bag plot BAG [--out DIR] [--urdf FILE]``: pictures and numbers of a recorded run.
+"""``aac-ros bag plot BAG [--out DIR] [--urdf FILE] [--namespace NS]``: pictures and numbers of
+a recorded run.
 
 Reads the bag with :mod:`aac_ros.bag.reader` (messages decoded with rclpy's deserialiser) and
 writes into ``DIR`` (default ``<BAG>_plots``):
 
 ``joints.png``
     Per joint: the measured angle (``/joint_states`` position, rad) against the planned mean
-    trajectory of every plan (``/aac/plan``, dashed, from its start) and the goals' target
-    angles (crosses at their target times).
+    trajectory of every plan (``/aac/plan``, a wide light line from its start; dotted where a
+    pre-emption cut it off) and the goals' target angles (crosses at their target times).
 ``torques.png``
     Per joint: the applied torque (``/joint_states`` effort; the controller's command on
     ``/effort_controller/commands`` thin, when both are recorded) against the URDF effort
@@ -14,23 +15,29 @@ writes into ``DIR`` (default ``<BAG>_plots``):
 ``hand_path.png``
     The hand (forward kinematics of the recorded joint states with the model) in three
     projections of the root frame, the planned hand path (forward kinematics of the plans'
-    points) and the hand targets.
+    points; dotted where cut off) and the hand targets.
 ``per_goal.png``
     Per goal: end error (joint, mrad; hand, mm) and torque energy.
 ``summary.json``, ``per_goal.csv``
     The numbers (below). ``index.html`` shows it all.
 
 The model: ``--urdf FILE``, else the URDF recorded on ``/robot_description``
-(``std_msgs/String``, the last one) if the bag has one, else the package's human arm.
+(``std_msgs/String``, the last one) if the bag has one, else the package's human arm. A stack
+run under a namespace (``/arm2/joint_states``, ...; ``/diagnostics`` is shared) is found by
+itself when it is the only one in the bag, else chosen with ``--namespace``.
 
 Per-goal segments: each plan on ``/aac/plan`` (its ``header.frame_id`` is the goal id, its
 stamp the start) covers ``[start, start + last point time]`` (target times plus the task
-window), cut at the start of the next plan when that one pre-empts it. In a segment:
+window), cut where the next plan pre-empts it: the controller switches to a new policy when
+it arrives, not at its start (it holds the posture until then), so the cut is the log time of
+the next goal's acceptance on ``/diagnostics`` (:func:`takeover_ns`); a plan pre-empted before
+its start gets an empty segment. In a segment:
 
 * ``end_error_mrad`` = max over joints of ``|θ(t_end) − ξ|`` at the last joint state of the
   segment, ``ξ`` = the goal's last target (``/aac/goal``; a hand goal's: the plan's last point);
 * ``hand_end_error_mm`` = ``|hand(θ(t_end)) − target|``, target = the hand goal's point (the
-  planner's acknowledgement ``hand_target``) or the forward kinematics of ``ξ``;
+  recorded ``/aac/goal_point``, checked against the acknowledgement's ``hand_target``) or the
+  forward kinematics of ``ξ``;
 * ``energy`` = :func:`aac_ros.core.metrics.energy` of the torques applied in the segment
   (joint-state efforts of the states in ``(start, t_end]``: the effort of a state is the torque
   over the step that led to it; without efforts the commands answering the states in
@@ -267,11 +274,40 @@ class RawRecording:
     bad_states: int = 0
     counts: dict[str, int] = field(default_factory=dict)
     path: Path = Path()
+    namespace: str = ""
+
+
+def stack_namespace(topics: dict[str, Any], namespace: str | None, where: Path) -> str:
+    """The namespace of the stack in a bag: ``namespace`` normalised (``"arm2"`` →
+    ``"/arm2"``), or, when None, ``""`` if the bag has ``/joint_states``, else the prefix of
+    its only ``<ns>/joint_states`` (JointState).
+
+    Raises
+    ------
+    UserError
+        No joint states, or several namespaced ones and no ``namespace`` given.
+    """
+    if namespace is not None:
+        parts = [p for p in namespace.strip().split("/") if p]
+        return "/" + "/".join(parts) if parts else ""
+    js = TOPIC_TYPES["/joint_states"]
+    if "/joint_states" in topics:
+        return ""
+    found = sorted(t[:-len("/joint_states")] for t, info in topics.items()
+                   if t.endswith("/joint_states") and info.type == js)
+    if len(found) == 1:
+        return found[0]
+    if found:
+        raise UserError(f"{where}: joint states of several stacks ({', '.join(found)}): "
+                        "choose one with --namespace")
+    raise UserError(f"{where}: no /joint_states of type {js} in the bag: nothing to plot")
 
 
 def read_raw(bag_dir: str | os.PathLike,
-             progress: Callable[[str], None] | None = None) -> RawRecording:
-    """Decode the topics of :data:`TOPIC_TYPES` from a bag (rclpy's deserialiser).
+             progress: Callable[[str], None] | None = None,
+             namespace: str | None = None) -> RawRecording:
+    """Decode the topics of :data:`TOPIC_TYPES` from a bag (rclpy's deserialiser); with a
+    ``namespace`` (see :func:`stack_namespace`) every one but ``/diagnostics`` under it.
 
     Raises
     ------
@@ -283,24 +319,28 @@ def read_raw(bag_dir: str | os.PathLike,
 
     bag = open_bag(bag_dir)
     deserialize = _deserializer()
+    ns = stack_namespace(bag.topics, namespace, bag.path)
+    actual = {base: base if base == "/diagnostics" else ns + base for base in TOPIC_TYPES}
     # a foreign type under one of these names is not ours to decode
-    wanted = {t: ty for t, ty in TOPIC_TYPES.items()
-              if t in bag.topics and bag.topics[t].type == ty}
-    if "/joint_states" not in wanted:
-        raise UserError(f"{bag.path}: no /joint_states of type sensor_msgs/msg/JointState in "
-                        "the bag: nothing to plot")
+    wanted = {actual[b]: ty for b, ty in TOPIC_TYPES.items()
+              if actual[b] in bag.topics and bag.topics[actual[b]].type == ty}
+    if actual["/joint_states"] not in wanted:
+        raise UserError(f"{bag.path}: no {actual['/joint_states']} of type "
+                        f"{TOPIC_TYPES['/joint_states']} in the bag: nothing to plot")
+    base_of = {t: b for b, t in actual.items()}
     classes = {t: message_class(ty) for t, ty in wanted.items()}
     total = sum(bag.topics[t].message_count for t in wanted) or 1
-    raw = RawRecording(path=bag.path)
+    raw = RawRecording(path=bag.path, namespace=ns)
     names: tuple[str, ...] = ()
     done = 0
     for m in iter_bag(bag, wanted):
         done += 1
+        topic = base_of[m.topic]
         raw.counts[m.topic] = raw.counts.get(m.topic, 0) + 1
         if progress is not None and done % 1000 == 0:
             progress(f"reading {done}/{total} messages ({100 * done / total:.0f} %)")
-        state = parse_joint_state(m.data) if m.topic == "/joint_states" else None
-        if m.topic == "/effort_controller/commands":
+        state = parse_joint_state(m.data) if topic == "/joint_states" else None
+        if topic == "/effort_controller/commands":
             cmd = parse_float64_array(m.data)
             if cmd is not None:
                 raw.cmds.append((cmd[0], m.log_time_ns, cmd[1]))
@@ -311,7 +351,7 @@ def read_raw(bag_dir: str | os.PathLike,
             except Exception as exc:  # noqa: BLE001 - rclpy raises assorted errors on bad CDR
                 raise UserError(f"{bag.mcap_path}: cannot decode a {m.topic} message at log "
                                 f"time {m.log_time_ns} ns ({type(exc).__name__})") from None
-            if m.topic == "/joint_states":
+            if topic == "/joint_states":
                 state = (_stamp_ns(msg.header.stamp), tuple(msg.name),
                          np.asarray(msg.position, dtype=np.float64),
                          np.asarray(msg.effort, dtype=np.float64) if len(msg.effort) == len(
@@ -323,25 +363,25 @@ def read_raw(bag_dir: str | os.PathLike,
                 raw.bad_states += 1
                 continue
             raw.states.append((state[0], names, state[2], state[3]))
-        elif m.topic == "/effort_controller/commands":
+        elif topic == "/effort_controller/commands":
             raw.cmds.append((int(msg.layout.data_offset), m.log_time_ns,
                              np.asarray(msg.data, dtype=np.float64)))
-        elif m.topic == "/aac/plan":
+        elif topic == "/aac/plan":
             raw.plans.append((msg.header.frame_id, _stamp_ns(msg.header.stamp),
                               np.array([_duration_s(p.time_from_start) for p in msg.points]),
                               list(msg.joint_names), [np.asarray(p.positions, dtype=np.float64)
                                                       for p in msg.points], m.log_time_ns))
-        elif m.topic == "/aac/goal":
+        elif topic == "/aac/goal":
             if msg.header.frame_id and msg.points:
                 raw.goals.append((msg.header.frame_id,
                                   np.array([_duration_s(p.time_from_start) for p in msg.points]),
                                   list(msg.joint_names),
                                   [np.asarray(p.positions, dtype=np.float64) for p in msg.points],
                                   m.log_time_ns))
-        elif m.topic == "/aac/goal_point":
+        elif topic == "/aac/goal_point":
             raw.points.append((m.log_time_ns, np.array([msg.point.x, msg.point.y, msg.point.z]),
                                msg.header.frame_id))
-        elif m.topic == "/diagnostics":
+        elif topic == "/diagnostics":
             for st in msg.status:
                 if st.name != ACK_NAME:
                     continue
@@ -354,7 +394,7 @@ def read_raw(bag_dir: str | os.PathLike,
                 if gid not in raw.acks:
                     raw.ack_order.append(gid)
                 raw.acks[gid] = values
-        elif m.topic == "/robot_description":
+        elif topic == "/robot_description":
             raw.urdf_text = str(msg.data)
     if not raw.states:
         raise UserError(f"{bag.path}: no usable /joint_states message in the bag: nothing to "
@@ -481,8 +521,25 @@ def _nan_to_none(x: Any) -> Any:
     return x
 
 
+def takeover_ns(rec: Recording, plan: PlanRec) -> int:
+    """When ``plan`` replaced the one before it on the robot: the controller switches to a
+    new policy at the first state after it arrived (and holds until its start), so this is
+    the log time of the planner's acceptance (published with the policy), else of the plan
+    message; its start if the log times are not on the stamps' clock (a recorder on another
+    time source)."""
+    ack = rec.acks.get(plan.goal_id, {})
+    t = plan.log_ns
+    if ack.get("result") == "accepted" and ack.get("log_time_ns", "").isdigit():
+        t = min(t, int(ack["log_time_ns"]))
+    lo, hi = int(rec.stamps[0]), int(rec.stamps[-1])
+    if not lo - 3_600_000_000_000 <= t <= hi + 3_600_000_000_000:
+        return plan.start_ns
+    return t
+
+
 def _segments(rec: Recording) -> list[tuple[PlanRec, int, bool]]:
-    """``(plan, end_ns, preempted)`` per non-empty plan, in publication order."""
+    """``(plan, end_ns, preempted)`` per non-empty plan, in publication order: from its start
+    to its end, or to when the next plan took over (:func:`takeover_ns`), if earlier."""
     out = []
     plans = rec.plans
     for i, p in enumerate(plans):
@@ -490,11 +547,32 @@ def _segments(rec: Recording) -> list[tuple[PlanRec, int, bool]]:
             continue
         end = p.start_ns + int(round(p.times[-1] * 1e9))
         preempted = False
-        if i + 1 < len(plans) and plans[i + 1].start_ns < end:
-            end = max(plans[i + 1].start_ns, p.start_ns)
-            preempted = True
+        if i + 1 < len(plans):
+            nxt = takeover_ns(rec, plans[i + 1])
+            if nxt < end:
+                end = max(nxt, p.start_ns)
+                preempted = True
         out.append((p, end, preempted))
     return out
+
+
+def _hand_target(rec: Recording, goal_id: str, ack: dict[str, str]) -> np.ndarray | None:
+    """A hand goal's point: the acknowledgement's ``hand_target`` (6 digits), or rather the
+    recorded ``/aac/goal_point`` it came from (the planner numbers them ``point-1``, ... in
+    arrival order) when that one agrees with it."""
+    try:
+        acked = np.array([float(c) for c in ack.get("hand_target", "").split()])
+    except ValueError:
+        return None
+    if acked.shape != (3,):
+        return None
+    if goal_id.startswith("point-") and goal_id[6:].isdigit():
+        k = int(goal_id[6:]) - 1
+        if 0 <= k < len(rec.points):
+            exact = rec.points[k][1]
+            if np.allclose(exact, acked, rtol=1e-5, atol=1e-6):
+                return exact
+    return acked
 
 
 def per_goal(rec: Recording, model) -> list[dict[str, Any]]:
@@ -524,13 +602,9 @@ def per_goal(rec: Recording, model) -> list[dict[str, Any]]:
         else:
             target = final_plan
             source = "plan"
-        hand_target = None
-        if "hand_target" in ack:
-            try:
-                hand_target = np.array([float(c) for c in ack["hand_target"].split()])
-                source = "plan+hand_target" if goal is None else source
-            except ValueError:
-                hand_target = None
+        hand_target = _hand_target(rec, gid, ack)
+        if hand_target is not None and goal is None:
+            source = "plan+hand_target"
         if hand_target is None or hand_target.shape != (3,):
             hand_target = (model.hand_position(target) if np.all(np.isfinite(target))
                            else None)
@@ -644,12 +718,17 @@ def plot_joints(rec: Recording, path: Path) -> None:
     t = (rec.stamps[::k] - t0) * 1e-9
     fig = _figure(10, 1.5 * n + 1)
     axes = fig.subplots(n, 1, sharex=True, squeeze=False)[:, 0]
+    segments = _segments(rec)
     for j, ax in enumerate(axes):
-        for i, p in enumerate(rec.plans):  # wide and light under the measurement
-            if len(p.times):
-                ax.plot((p.start_ns - t0) * 1e-9 + p.times, p.positions[:, j], "-",
-                        color="C1", lw=4.0, alpha=0.45, solid_capstyle="butt",
-                        label="plan" if j == 0 and i == 0 else None)
+        for i, (p, end_ns, preempted) in enumerate(segments):
+            # wide and light under the measurement; what a pre-emption cut off dotted
+            tp = (p.start_ns - t0) * 1e-9 + p.times
+            used = p.times <= (end_ns - p.start_ns) * 1e-9 + 1e-9
+            ax.plot(tp[used], p.positions[used, j], "-", color="C1", lw=4.0, alpha=0.45,
+                    solid_capstyle="butt", label="plan" if j == 0 and i == 0 else None)
+            if preempted and not used.all():
+                ax.plot(tp[~used], p.positions[~used, j], ":", color="C1", lw=1.5,
+                        label="plan (pre-empted)" if j == 0 else None)
         ax.plot(t, rec.q[::k, j], color="C0", lw=1.1, label="measured" if j == 0 else None)
         first = True
         for plan in rec.plans:
@@ -755,8 +834,9 @@ def plot_hand(rec: Recording, model, path: Path) -> np.ndarray:
 
     k = _stride(len(rec.stamps))
     hand = metrics.hand_path(model, rec.q)
-    planned = [metrics.hand_path(model, p.positions) for p in rec.plans
-               if len(p.times) and np.all(np.isfinite(p.positions))]
+    planned = [(metrics.hand_path(model, p.positions),
+                p.times <= (end_ns - p.start_ns) * 1e-9 + 1e-9)
+               for p, end_ns, _ in _segments(rec) if np.all(np.isfinite(p.positions))]
     targets = hand_targets(rec, model)
     fig = _figure(13, 4.8)
     axes = fig.subplots(1, 3)
@@ -764,10 +844,12 @@ def plot_hand(rec: Recording, model, path: Path) -> np.ndarray:
              ("front (y left, z up)", 1, 2))
     root = model.root_frame
     for ax, (title, a, b) in zip(axes, views):
-        ax.plot(hand[::k, a], hand[::k, b], color="C0", lw=1.5, label="measured hand")
-        for i, h in enumerate(planned):
-            ax.plot(h[:, a], h[:, b], "--", color="C1", lw=1.0,
+        for i, (h, used) in enumerate(planned):  # wide and light under the measurement
+            ax.plot(h[used, a], h[used, b], "-", color="C1", lw=4.0, alpha=0.45,
                     label="planned hand" if i == 0 else None)
+            if not used.all():
+                ax.plot(h[~used, a], h[~used, b], ":", color="C1", lw=1.5)
+        ax.plot(hand[::k, a], hand[::k, b], color="C0", lw=1.3, label="measured hand")
         if len(targets):
             ax.plot(targets[:, a], targets[:, b], "x", color="C2", ms=9, mew=2, label="target")
         ax.plot(hand[0, a], hand[0, b], "o", color="k", ms=5, label="start")
@@ -795,7 +877,7 @@ def plot_goals(rows: list[dict[str, Any]], path: Path) -> None:
         _save(fig, path)
         return
     x = np.arange(len(planned))
-    labels = [r["goal_id"] for r in planned]
+    labels = [r["goal_id"] + ("\n(pre-empted)" if r["preempted"] else "") for r in planned]
     for ax, key, unit, color in ((axes[0], "end_error_mrad", "joint end error (mrad)", "C0"),
                                  (axes[1], "hand_end_error_mm", "hand end error (mm)", "C2"),
                                  (axes[2], "energy", "energy (N^2 m^2 s)", "C3")):
@@ -865,7 +947,8 @@ class PlotResult:
 
 def plot_bag(bag_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None,
              urdf: str | os.PathLike | None = None,
-             progress: Callable[[str], None] | None = None) -> PlotResult:
+             progress: Callable[[str], None] | None = None,
+             namespace: str | None = None) -> PlotResult:
     """Write the plots, ``summary.json``, ``per_goal.csv`` and ``index.html`` of a bag.
 
     Parameters
@@ -879,6 +962,9 @@ def plot_bag(bag_dir: str | os.PathLike, out_dir: str | os.PathLike | None = Non
         Model URDF (default: the bag's ``/robot_description``, else the human arm).
     progress
         Called with progress texts (e.g. a :class:`Progress`).
+    namespace
+        The stack's namespace (``aac-ros up --namespace``): its topics are ``<ns>/joint_states``
+        etc.; None: none if the bag has ``/joint_states``, else the only one it has.
 
     Raises
     ------
@@ -891,7 +977,7 @@ def plot_bag(bag_dir: str | os.PathLike, out_dir: str | os.PathLike | None = Non
     if urdf is not None and not Path(urdf).is_file():
         raise UserError(f"{urdf}: URDF file does not exist")
     chosen = choose_model(bag_dir, urdf, None) if urdf is not None else None  # fail fast
-    raw = read_raw(bag_dir, say)
+    raw = read_raw(bag_dir, say, namespace)
     model, source = chosen or choose_model(bag_dir, None, raw.urdf_text)
     rec = build_recording(raw, model.joint_names)
     try:
@@ -904,6 +990,7 @@ def plot_bag(bag_dir: str | os.PathLike, out_dir: str | os.PathLike | None = Non
     say("computing per-goal numbers", True)
     rows = per_goal(rec, model)
     summary = summarise(rec, model, source, rows, bag_dir)
+    summary["namespace"] = raw.namespace
     files = []
     steps = (("joints.png", lambda p: plot_joints(rec, p)),
              ("torques.png", lambda p: plot_torques(rec, model, p)),
@@ -928,6 +1015,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, help="output directory (default BAG_plots)")
     parser.add_argument("--urdf", type=Path, help="URDF of the robot (default: the bag's "
                         "/robot_description, else config/human_arm.urdf)")
+    parser.add_argument("--namespace", metavar="NS", help="the stack's namespace (its topics "
+                        "NS/joint_states, ...; default: none, or the only one in the bag)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     from aac_ros.paths import ensure_ament_prefix
@@ -935,13 +1024,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     ensure_ament_prefix()
     try:
         result = plot_bag(args.bag, args.out, args.urdf,
-                          progress=Progress(enabled=not args.quiet))
+                          progress=Progress(enabled=not args.quiet), namespace=args.namespace)
     except UserError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # e.g. disk full while writing a PNG
         print(f"{PROG}: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
         return 2
+    except Exception as exc:  # noqa: BLE001 - a bug, still one line (and exit 1, not 2)
+        text = " ".join(str(exc).split())[:300]
+        print(f"{PROG}: error: internal error: {type(exc).__name__}: {text}", file=sys.stderr)
+        return 1
     print(result.out.resolve())
     return 0
 
