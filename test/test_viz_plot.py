@@ -174,6 +174,27 @@ def test_boxes_spheres_meshes_and_colours_of_a_urdf(tmp_path):
     np.testing.assert_allclose(shapes[2].position, ob.act(np.array([0.2, 0, 0])), atol=1e-12)
 
 
+def test_without_the_urdf_file_bones_join_the_joints():
+    model = ArmModel.default()
+    model.source = "/gone/robot_description.urdf"  # e.g. loaded from a deleted temporary file
+    markers = ArmMarkers(model)
+    ref = Reference()
+    q = _random_q(model, np.random.default_rng(5))
+    qr = ref.q(model.joint_names, q)
+    pin.forwardKinematics(ref.model, ref.data, qr)
+    pin.updateFramePlacements(ref.model, ref.data)
+    def at(name):
+        return np.array(ref.data.oMf[ref.model.getFrameId(name)].translation)
+    segments = [("shoulder_rotation", "elbow_flexion"), ("elbow_pronation", "wrist_flexion"),
+                ("wrist_deviation", "hand")]
+    shapes = markers.shapes(q)
+    assert len(shapes) == 3
+    for s, (a, b) in zip(shapes, segments):
+        axis = _rot(s.orientation)[:, 2]
+        ends = np.array([s.position - s.scale[2] / 2 * axis, s.position + s.scale[2] / 2 * axis])
+        np.testing.assert_allclose(ends, [at(a), at(b)], atol=1e-12)
+
+
 def test_plan_at_interpolates_and_holds_the_last_point():
     times = np.array([0.0, 0.01, 0.02])
     pos = np.array([[0.0, 1.0], [1.0, 1.0], [3.0, 0.0]])

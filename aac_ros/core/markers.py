@@ -19,7 +19,8 @@ the link placements):
   [:data:`BONE_RADIUS_MIN`, :data:`BONE_RADIUS_MAX`]); a mesh on a link without child joints
   becomes a sphere at the visual origin.
 
-A URDF without any ``<visual>`` gets bones for every link. Colours: the visual's
+A URDF without any ``<visual>`` gets bones for every link, and so does a model whose URDF
+file is not at hand (:func:`model_bones`, from the Pinocchio model's joint placements). Colours: the visual's
 ``<material><color rgba>`` (or the robot-level material of that name), else
 :data:`DEFAULT_COLOR`. Every pose is in the model's root frame (:attr:`ArmModel.root_frame`,
 ``base_link`` for the human arm).
@@ -38,8 +39,8 @@ import pinocchio as pin
 from aac_ros.core.model import ArmModel
 from aac_ros.errors import UserError
 
-__all__ = ["ArmMarkers", "Shape", "Visual", "parse_visuals", "quaternion_xyzw",
-           "DEFAULT_COLOR"]
+__all__ = ["ArmMarkers", "Shape", "Visual", "parse_visuals", "model_bones", "plan_at",
+           "quaternion_xyzw", "DEFAULT_COLOR"]
 
 #: RGBA of links whose URDF visual has no colour (skin).
 DEFAULT_COLOR = (0.93, 0.76, 0.64, 1.0)
@@ -239,6 +240,32 @@ def parse_visuals(urdf: str | os.PathLike) -> list[Visual]:
     return out
 
 
+def model_bones(model: ArmModel) -> list[Visual]:
+    """Without a URDF: a cylinder from each joint to each of its child joints, fixed to the
+    parent joint's link (from the Pinocchio model's joint placements)."""
+    m = model.model
+    link_of: dict[int, str] = {}
+    for f in m.frames:  # the body frame that sits at its joint (identity placement)
+        if f.type == pin.FrameType.BODY and int(f.parentJoint) not in link_of and np.allclose(
+                f.placement.homogeneous, np.eye(4)):
+            link_of[int(f.parentJoint)] = str(f.name)
+    out = []
+    for j in range(1, m.njoints):
+        parent = int(m.parents[j])
+        if parent in link_of:
+            bone = _bone(link_of[parent], np.array(m.jointPlacements[j].translation),
+                         DEFAULT_COLOR, "none")
+            if bone is not None:
+                out.append(bone)
+    hand = m.frames[model.hand_frame_id]  # and from the last joint to the hand
+    if int(hand.parentJoint) in link_of:
+        bone = _bone(link_of[int(hand.parentJoint)], np.array(hand.placement.translation),
+                     DEFAULT_COLOR, "none")
+        if bone is not None:
+            out.append(bone)
+    return out
+
+
 def quaternion_xyzw(R: np.ndarray) -> np.ndarray:
     """Unit quaternion (x, y, z, w) of a rotation matrix, w >= 0."""
     q = np.array(pin.Quaternion(np.asarray(R, dtype=np.float64)).coeffs(), dtype=np.float64)
@@ -262,8 +289,12 @@ class ArmMarkers:
         self.model = model
         self.root_frame = model.root_frame
         self._data = model.model.createData()  # own data: never disturbs the model's
-        source = urdf if urdf is not None else model.source
-        visuals = parse_visuals(source)
+        if urdf is not None:
+            visuals = parse_visuals(urdf)
+        elif Path(model.source).is_file():
+            visuals = parse_visuals(model.source)
+        else:  # e.g. a model built from a /robot_description that is gone: bones only
+            visuals = model_bones(model)
         frames = model.model
         self.visuals: list[Visual] = []
         self._frame_ids: list[int] = []
