@@ -569,7 +569,13 @@ def test_bag_plot_of_a_recorded_run(recorded_run, tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     model = ArmModel.default()
     expected = _independent(bag, model, point, point_id)
-    assert summary["model"] == URDF and summary["root_frame"] == "base_link"
+    # the model: the URDF the stack recorded on /robot_description (sim_arm offers it), else
+    # the package's human arm
+    from aac_ros.bag import open_bag
+
+    recorded = "/robot_description" in open_bag(bag).topics
+    assert summary["model"] == ("bag:/robot_description" if recorded else URDF), summary["model"]
+    assert summary["root_frame"] == "base_link"
     assert summary["joint_states"] == expected["_total"]["joint_states"]
     assert summary["duration_s"] == pytest.approx(expected["_total"]["duration_s"], abs=1e-9)
     assert summary["energy_total"] == pytest.approx(expected["_total"]["energy"], rel=1e-9)
