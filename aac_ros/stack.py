@@ -367,7 +367,11 @@ def demo_main(argv: Sequence[str] | None = None) -> int:
     """``aac-ros demo``: stack + goal sequence + bag + summary; exit 0 if all goals accepted."""
     p = argparse.ArgumentParser(prog="aac-ros demo")
     p.add_argument("--out", type=Path, help="run directory (bag in OUT/bag, node logs in OUT/logs)")
-    p.add_argument("--goals", type=Path, help="goal file (default config/demo_goals.yaml)")
+    p.add_argument("--goals", type=Path, help="goal file (default config/demo_goals.yaml; "
+                                                  "with --robot: a move out and back)")
+    p.add_argument("--robot", default="human", metavar="NAME",
+                   help="the arm: human (the package's, default), panda or ur5 (URDFs from "
+                        "example-robot-data)")
     p.add_argument("--noise", type=float, help="sim_arm noise_c (default 0)")
     p.add_argument("--seed", type=int, help="sim_arm seed")
     p.add_argument("--timeout", type=float, default=120.0,
@@ -378,12 +382,32 @@ def demo_main(argv: Sequence[str] | None = None) -> int:
     ns = p.parse_args(argv)
     from aac_ros.core.goal import parse_goal_file
 
-    goals_file = ns.goals or config_path("demo_goals.yaml")
-    specs = parse_goal_file(goals_file)
+    ns.urdf, ns.locked = "", []
+    if ns.robot != "human":
+        from aac_ros.core.goal import parse_goals
+        from aac_ros.robots import demo_goals, robot
+
+        entry, path = robot(ns.robot)
+        ns.urdf, ns.locked = str(path), list(entry.locked)
+    if ns.goals or ns.robot == "human":
+        goals_file = ns.goals or config_path("demo_goals.yaml")
+        specs = parse_goal_file(goals_file)
+    else:
+        goals_file = f"{ns.robot}: out and back (aac_ros.robots)"
+        specs = parse_goals(demo_goals(entry), ns.robot)
     os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 200)))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     out = ns.out or _default_out("aac_ros_demo")
     extra = _extra(ns)
+    if ns.urdf:
+        model_args = ["-p", f"urdf_path:={ns.urdf}"]
+        if ns.locked:
+            model_args += ["-p", "locked_joints:=[" + ",".join(f"'{j}'" for j in ns.locked)
+                           + "]"]
+        for name in ("sim_arm", "controller", "planner"):
+            extra[name] = extra.get(name, []) + model_args
+        extra["sim_arm"] += ["-p", "initial_positions:=[" + ",".join(
+            repr(float(v)) for v in entry.home) + "]"]
     # The summary comes from the bag: the recorder keeps up (lockstep back-pressure, sim_arm's
     # lockstep_recorder_window), and the loop is paced (--rate) to about half real time.
     if ns.rate > 0:
@@ -412,7 +436,7 @@ def demo_main(argv: Sequence[str] | None = None) -> int:
         # The summary is computed from the bag: every joint state the recorder wrote.
         from aac_ros.nodes.common import load_model
 
-        model = load_model("")
+        model = load_model(ns.urdf, ns.locked)
         rec = _Recorder.from_bag(bag, model.joint_names)
         results = [summarise_move(model, rec, *m) for m in moves]
         print(format_table(results))
@@ -429,7 +453,8 @@ def demo_main(argv: Sequence[str] | None = None) -> int:
     try:  # pictures of the run next to the bag (aac-ros bag plot); never fails the demo
         from aac_ros.bag.plot import plot_bag
 
-        print(f"aac-ros demo: plots {plot_bag(bag, out / 'plots').out / 'index.html'}")
+        print(f"aac-ros demo: plots "
+              f"{plot_bag(bag, out / 'plots', urdf=ns.urdf or None).out / 'index.html'}")
     except Exception as exc:  # noqa: BLE001
         print(f"aac-ros demo: warning: no plots: {' '.join(str(exc).split())[:300]}",
               file=sys.stderr)
@@ -450,8 +475,8 @@ def _run_demo(stack: Stack, specs, ns, stop: _Stop, moves: list[tuple]) -> int:
     from aac_ros.paths import ensure_ament_prefix
 
     ensure_ament_prefix()
-    model = load_model("")
-    resolve = target_resolver(model)
+    model = load_model(ns.urdf, ns.locked)
+    resolve = target_resolver(model) if not ns.urdf else None
     planner_params = _read_params("planner")
     window = float(planner_params.get("task_window", 0.3))
     dt = float(planner_params.get("dt", 1e-3))
@@ -531,6 +556,7 @@ def _read_params(exe: str) -> dict:
 
     try:
         data = yaml.safe_load(config_path(f"{exe}.yaml").read_text()) or {}
-        return dict(data.get(exe, {}).get("ros__parameters", {}))
+        node = data.get(f"/**/{exe}") or data.get(exe) or {}
+        return dict(node.get("ros__parameters", {}))
     except (OSError, yaml.YAMLError, AttributeError):
         return {}

@@ -1,7 +1,8 @@
 # Parameters of the controller node.
-controller:
+/**/controller:  # any namespace
   ros__parameters:
-    urdf_path: ""             # "" = config/human_arm.urdf
+    urdf_path: ""             # "" = /robot_description if published, else config/human_arm.urdf
+    locked_joints: []         # joints fixed at their neutral angle (e.g. a gripper's fingers)
     joints: []                # command joint order; [] = URDF order
     dt: 0.001                 # s
     state_timeout: 0.5        # s (wall): "fault: no joint states" after this (changeable at run time)

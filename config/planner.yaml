@@ -1,7 +1,8 @@
 # Parameters of the planner node (the paper's weights, section VI).
-planner:
+/**/planner:  # any namespace
   ros__parameters:
     urdf_path: ""
+    locked_joints: []         # joints fixed at their neutral angle (e.g. a gripper's fingers)
     dt: 0.001                 # s
     task_window: 0.3          # s after each target time
     p_angle: 200000.0

@@ -3,7 +3,7 @@
 #   topics:  string array of names or regular expressions (full match); not set = all topics
 #   exclude: string array of names or regular expressions (full match); not set = none
 #   e.g. -p "topics:=['/joint_states', '/aac/.*']" -p "exclude:=['/rosout']"
-recorder:
+/**/recorder:  # any namespace
   ros__parameters:
     bag_path: ""              # "" = aac_ros_<YYYY_MM_DD-HH_MM_SS> in the working directory
     include_hidden: false     # record topics with a name part starting with "_"

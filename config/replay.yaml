@@ -2,7 +2,7 @@
 # file; --ros-args -p NAME:=VALUE overrides them (bag_path is required).
 #   topics:  string array of names or regular expressions (full match); not set = all topics
 #   exclude: string array of names or regular expressions (full match); not set = none
-replay:
+/**/replay:  # any namespace
   ros__parameters:
     bag_path: ""            # the bag directory (metadata.yaml + .mcap); required
     rate: 1.0               # playback speed factor (> 0)

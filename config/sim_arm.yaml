@@ -1,8 +1,10 @@
 # Parameters of the sim_arm node (ROS 2 params file; load with --ros-args --params-file).
-sim_arm:
+/**/sim_arm:  # any namespace
   ros__parameters:
     mode: lockstep            # lockstep (sim time, /clock, deterministic) | realtime (1 kHz wall)
     urdf_path: ""             # "" = the package's config/human_arm.urdf
+    locked_joints: []         # joints fixed at their neutral angle (e.g. a gripper's fingers)
+    publish_robot_description: true  # the URDF on /robot_description (latched)
     dt: 0.001                 # s
     integrator: rk4           # rk4 | gl4
     substeps: 1

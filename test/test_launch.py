@@ -111,7 +111,8 @@ def test_launch_description_loads_and_builds_the_nodes(monkeypatch, tmp_path):
     ld = m.generate_launch_description()
     assert isinstance(ld, LaunchDescription)
     args = {a.name: a for a in ld.entities if isinstance(a, DeclareLaunchArgument)}
-    assert set(args) == {"mode", "use_sim_time", "urdf_path", "record", "bag_path", "nodes"}
+    assert set(args) == {"mode", "use_sim_time", "urdf_path", "record", "bag_path", "nodes",
+                         "namespace"}
     opaque = [a for a in ld.entities if isinstance(a, OpaqueFunction)]
     assert len(opaque) == 1
 
@@ -145,6 +146,6 @@ def effective_parameters(param_files: list[str], node: str) -> dict:
     out: dict = {}
     for path in param_files:
         data = yaml.safe_load(Path(path).read_text()) or {}
-        for key in (node, f"/{node}", "/**"):
+        for key in ("/**", f"/**/{node}", node, f"/{node}"):
             out.update((data.get(key) or {}).get("ros__parameters", {}))
     return out

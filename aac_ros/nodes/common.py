@@ -68,6 +68,10 @@ CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                        reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
 
+#: /robot_description: latched, as robot_state_publisher offers it.
+DESCRIPTION_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: The recorder's progress (``rosgraph_msgs/Clock``): the stamp up to which it has written
 #: ``/clock`` and ``/joint_states``. A lockstep ``sim_arm`` steps at most
 #: ``lockstep_recorder_window`` steps ahead of it (back-pressure: nothing is lost).
@@ -115,24 +119,87 @@ def set_stamp_ns(stamp: Any, t_ns: int) -> None:
     stamp.sec, stamp.nanosec = divmod(int(t_ns), 1_000_000_000)
 
 
-def load_model(path: str = ""):
-    """:class:`~aac_ros.core.model.ArmModel` from a URDF path ('' = the package's human arm).
+def load_model(path: str = "", locked_joints: Sequence[str] = (), *,
+               text: str | None = None):
+    """:class:`~aac_ros.core.model.ArmModel` from a URDF path ('' = the package's human arm)
+    or from URDF ``text`` (a ``/robot_description``); ``locked_joints`` are left out of the
+    model, fixed at their neutral angle (e.g. a gripper's fingers).
 
     Raises
     ------
     UserError
         One line naming the file when it cannot be loaded.
     """
+    import tempfile
+
     from aac_ros.core.model import ArmModel
     from aac_ros.paths import config_path
 
+    tmp = None
+    if text is not None:
+        tmp = tempfile.NamedTemporaryFile("w", suffix=".urdf", prefix="robot_description_",
+                                          delete=False)
+        with tmp:
+            tmp.write(text)
+        path = tmp.name
     path = path or str(config_path("human_arm.urdf"))
+    what = "/robot_description" if text is not None else repr(path)
     try:
-        return ArmModel.from_urdf(path)
-    except UserError:
-        raise
+        return ArmModel.from_urdf(path, locked_joints=list(locked_joints) or None)
+    except UserError as exc:
+        raise UserError(str(exc).replace(path, what) if tmp else str(exc)) from None
     except Exception as exc:  # noqa: BLE001 - pinocchio raises assorted errors on bad files
-        raise UserError(f"cannot load URDF {path!r}: {' '.join(str(exc).split())[:300]}") from None
+        raise UserError(f"cannot load URDF {what}: {' '.join(str(exc).split())[:300]}") from None
+    finally:
+        if tmp is not None:
+            os.unlink(tmp.name)
+
+
+#: The robot's URDF as ``robot_state_publisher`` offers it: ``std_msgs/String``, reliable,
+#: transient local (a late subscriber gets it).
+ROBOT_DESCRIPTION_TOPIC = "/robot_description"
+
+
+def declare_model(node: Node, *, read_description: bool = True):
+    """Declare ``urdf_path`` and ``locked_joints`` and load the model they name.
+
+    ``urdf_path`` '' means: the URDF on ``/robot_description`` when a publisher of it is
+    found at start-up (``read_description``; as ``robot_state_publisher`` or ``sim_arm``
+    offer it), else the package's human arm. Returns ``(model, source)`` (source = the file
+    or ``/robot_description``).
+    """
+    urdf = declare(node, "urdf_path", "", "URDF of the arm ('' = /robot_description if it is "
+                   "published at start-up, else the package's human arm)")
+    locked = declare(node, "locked_joints", [], "joints fixed at their neutral angle and left "
+                     "out of the model (e.g. a gripper's fingers)", kind=list, item=str)
+    text = None
+    if not urdf and read_description:
+        text = _robot_description(node)
+    model = load_model(urdf, locked, text=text)
+    source = ROBOT_DESCRIPTION_TOPIC if text is not None else (urdf or "human arm (package)")
+    return model, source
+
+
+def _robot_description(node: Node, wait_s: float | None = None) -> str | None:
+    """The URDF text on ``/robot_description`` if it has a publisher (found within ``wait_s``,
+    default :data:`DISCOVERY_WAIT_S`)."""
+    from std_msgs.msg import String
+    from rclpy.wait_for_message import wait_for_message
+
+    wait_s = DISCOVERY_WAIT_S if wait_s is None else wait_s
+    name = node.resolve_topic_name(ROBOT_DESCRIPTION_TOPIC)
+    end = time.monotonic() + wait_s
+    while node.count_publishers(name) == 0:
+        if time.monotonic() > end:
+            return None
+        time.sleep(0.02)
+    ok, msg = wait_for_message(String, node, name, qos_profile=DESCRIPTION_QOS,
+                               time_to_wait=5.0)
+    if not ok or not msg.data.strip():
+        node.get_logger().warning(f"{name} has a publisher but sent no URDF in 5 s: using the "
+                                  "package's human arm")
+        return None
+    return msg.data
 
 
 class JointStateView:

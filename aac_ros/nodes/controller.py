@@ -66,7 +66,7 @@ from aac_ros.cdr import Float64ArrayEncoder, JointStateDecoder
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import (ERROR, LATCHED_QOS, OK, STATE_PUB_QOS, STATE_QOS, WARN,
                                   ClockCheck, Diagnostics, JointStateView, OnDemandSimTime, declare,
-                                  declare_cpu_affinity, declare_realtime_priority, load_model,
+                                  declare_cpu_affinity, declare_realtime_priority, declare_model,
                                   non_negative, positive, run_node, stamp_key_ns, stamp_to_ns,
                                   steady_clock, topic_name)
 
@@ -97,7 +97,6 @@ class Controller(Node):
 
     def __init__(self) -> None:
         super().__init__(self.NODE_NAME)
-        urdf = declare(self, "urdf_path", "", "URDF of the arm ('' = config/human_arm.urdf)")
         joints = declare(self, "joints", [], "joint order of the commands ([] = URDF order)",
                          kind=list, item=str)
         dt = declare(self, "dt", 1e-3, "nominal tick, s (integral-state updates; a policy's "
@@ -172,7 +171,8 @@ class Controller(Node):
         tick.warm_up()  # compile / load the per-tick kernels now, not on the first state
         t_warm = time.perf_counter() - t_warm
 
-        self.model = load_model(urdf)
+        self.model, source = declare_model(self)
+        self.get_logger().info(f"model: {source} ({self.model.n} joints)")
         names = list(self.model.joint_names)
         if joints:
             bad = [j for j in joints if j not in names]

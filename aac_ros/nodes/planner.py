@@ -109,7 +109,7 @@ from aac_ros.core.goal import (Goal, GoalRejected, hand_goal_posture, validate_c
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import (DIAG_QOS, ERROR, GOAL_QOS, LATCHED_QOS, OK, STATE_QOS, WARN,
                                   ClockCheck, Diagnostics, JointStateView, LatestMessage,
-                                  OnDemandSimTime, declare, load_model, non_negative, positive,
+                                  OnDemandSimTime, declare, declare_model, non_negative, positive,
                                   refuse_second_stack, run_node, set_attribute, set_stamp_ns,
                                   stamp_to_ns, steady_clock, topic_name)
 
@@ -153,7 +153,6 @@ class Planner(Node):
 
     def __init__(self) -> None:
         super().__init__(self.NODE_NAME)
-        urdf = declare(self, "urdf_path", "", "URDF of the arm ('' = config/human_arm.urdf)")
         self.dt = declare(self, "dt", 1e-3, "plan step, s (= the control tick)", check=positive)
         # runtime-changeable (on_change): they apply from the next goal on
         self.window = declare(self, "task_window", 0.3, "task window after each target time, s",
@@ -215,7 +214,8 @@ class Planner(Node):
         except ValueError as exc:
             raise UserError(f"{self.NODE_NAME}: {exc}") from None
         self._set_discount(discount)
-        self.model = load_model(urdf)
+        self.model, source = declare_model(self)
+        self.get_logger().info(f"model: {source} ({self.model.n} joints)")
         n = self.n = self.model.n
         self._state = JointStateView(self.model.joint_names)
         self.plan_id = 0

@@ -77,7 +77,7 @@ from aac_ros.cdr import ClockEncoder, Float64ArrayDecoder, JointStateEncoder
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import (ERROR, OK, PROGRESS_QOS, RECORDER_PROGRESS_TOPIC, STATE_PUB_QOS,
                                   STATE_QOS, WARN, Diagnostics, declare, declare_cpu_affinity,
-                                  declare_realtime_priority, load_model, non_negative, one_of,
+                                  declare_realtime_priority, declare_model, non_negative, one_of,
                                   positive, quiet_on_shutdown, refuse_second_stack, run_node,
                                   set_attribute,
                                   stamp_key_ns, steady_clock, topic_name)
@@ -97,7 +97,6 @@ class SimArm(Node):
         self.mode = declare(self, "mode", "lockstep", "lockstep: wait for the command of each "
                             "state (sim time, /clock); realtime: 1 kHz steady-clock loop",
                             check=one_of("lockstep", "realtime"), read_only=True)
-        urdf = declare(self, "urdf_path", "", "URDF of the arm ('' = config/human_arm.urdf)")
         self.dt = declare(self, "dt", 1e-3, "integration step and publish period, s",
                           check=positive, read_only=True)
         integrator = declare(self, "integrator", "rk4", "rk4 or gl4 (implicit Gauss-Legendre)",
@@ -144,7 +143,11 @@ class SimArm(Node):
         self.realtime_priority = declare_realtime_priority(self)
         self.cpu_affinity = declare_cpu_affinity(self)
 
-        self.model = load_model(urdf)
+        self.model, source = declare_model(self, read_description=False)
+        self.get_logger().info(f"model: {source}")
+        if declare(self, "publish_robot_description", True, "publish the URDF on "
+                   "/robot_description (latched), as robot_state_publisher does"):
+            self._publish_description()
         n = self.n = self.model.n
         if q0 and len(q0) != n:
             raise UserError(f"{self.NODE_NAME}: parameter 'initial_positions' has {len(q0)} "
@@ -248,6 +251,20 @@ class SimArm(Node):
         self.get_logger().info(
             f"{self.mode} simulation of {n} joints ({', '.join(self.model.joint_names)}), "
             f"dt={self.dt:g} s, noise c={noise_c:g}, seed={seed}")
+
+    def _publish_description(self) -> None:
+        """The URDF text on ``/robot_description`` (std_msgs/String, transient local)."""
+        from pathlib import Path
+
+        from std_msgs.msg import String
+
+        from aac_ros.nodes.common import DESCRIPTION_QOS, ROBOT_DESCRIPTION_TOPIC
+        from aac_ros.paths import config_path
+
+        path = self.get_parameter("urdf_path").value or str(config_path("human_arm.urdf"))
+        self._description_pub = self.create_publisher(String, ROBOT_DESCRIPTION_TOPIC,
+                                                      DESCRIPTION_QOS)
+        self._description_pub.publish(String(data=Path(path).read_text()))
 
     # ---- run-time parameter changes (declare(..., on_change=...)) ----------------------------
     def _set_max_rate(self, max_rate: float) -> None:
