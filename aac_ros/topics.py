@@ -14,12 +14,14 @@ POLICY = "/aac/policy"
 PLAN = "/aac/plan"
 RECORDER_PROGRESS = "/aac/recorder/progress"
 MARKERS = "/aac/markers"
+VIZ_PLAN_STATE = "/aac/viz/plan_state"
+VIZ_EFFORT_LIMIT = "/aac/viz/effort_limit"
 DIAGNOSTICS = "/diagnostics"
 
 #: The topics that belong to one stack (one arm); ``/diagnostics`` and ``/rosout`` are shared
 #: by every stack, as in any ROS system.
 STACK_TOPICS = (JOINT_STATES, COMMANDS, CLOCK, GOAL, GOAL_POINT, POLICY, PLAN,
-                RECORDER_PROGRESS, MARKERS)
+                RECORDER_PROGRESS, MARKERS, VIZ_PLAN_STATE, VIZ_EFFORT_LIMIT)
 
 
 def normalize_namespace(namespace: str) -> str:

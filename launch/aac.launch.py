@@ -10,7 +10,8 @@ Arguments: ``mode`` (lockstep | realtime), ``use_sim_time`` (auto = true in lock
 realtime; passed to every node but sim_arm, which is the /clock source in lockstep),
 ``urdf_path`` ('' = the package's arm), ``record`` (start the recorder), ``bag_path``
 ('' = a time-stamped directory), ``nodes`` (comma-separated subset of
-sim_arm,controller,planner,recorder; default all but the recorder, which ``record`` adds),
+sim_arm,controller,planner,recorder,viz; default sim_arm,controller,planner; ``record`` adds the
+recorder),
 ``namespace`` ('' = none; else node names and every stack topic, ``/clock`` too, move under
 it, as ``aac-ros up --namespace``).
 Each node loads its installed parameter file ``share/aac_ros/config/<node>.yaml``; the
@@ -21,7 +22,7 @@ from __future__ import annotations
 import os
 
 PACKAGE = "aac_ros"
-NODES = ("sim_arm", "controller", "planner", "recorder")
+NODES = ("sim_arm", "controller", "planner", "recorder", "viz")
 MODES = ("lockstep", "realtime")
 ARGUMENTS = {  # name: (default, description)
     "mode": ("lockstep", "sim_arm mode: lockstep (sim time, /clock) or realtime (wall time)"),

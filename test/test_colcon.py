@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-EXES = ("planner", "controller", "sim_arm", "recorder", "replay", "send_goal")
+EXES = ("planner", "controller", "sim_arm", "recorder", "replay", "send_goal", "viz")
 
 
 def _clean_copy(dst: Path) -> None:

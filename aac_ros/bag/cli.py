@@ -61,9 +61,11 @@ def repair_main(argv: Sequence[str] | None = None) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """``bag info|repair ...`` (the contract's single entry point)."""
     args = list(sys.argv[1:] if argv is None else argv)
-    table = {"info": info_main, "repair": repair_main}
+    from aac_ros.bag.plot import main as plot_main
+
+    table = {"info": info_main, "repair": repair_main, "plot": plot_main}
     if not args or args[0] not in table:
-        print("usage: aac-ros bag info|repair DIR", file=sys.stderr)
+        print("usage: aac-ros bag info|repair|plot DIR", file=sys.stderr)
         return 2
     return table[args[0]](args[1:])
 

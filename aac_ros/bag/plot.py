@@ -484,14 +484,31 @@ def read_recording(bag_dir: str | os.PathLike, joint_names: Sequence[str] | None
 # ------------------------------------------------------------------------------------------
 
 def choose_model(bag_dir: str | os.PathLike, urdf: str | os.PathLike | None,
-                 urdf_text: str | None):
-    """``(model, source)``: ``--urdf``, else the bag's ``/robot_description``, else the arm."""
+                 urdf_text: str | None, state_names: Sequence[str] = ()):
+    """``(model, source)``: ``--urdf``, else the bag's ``/robot_description``, else the arm.
+
+    URDF joints that the recorded states do not name (``state_names``: e.g. a gripper's
+    fingers, locked in the stack) are locked.
+    """
+    import xml.etree.ElementTree as ET
+
     from aac_ros.core.model import ArmModel
     from aac_ros.paths import config_path
 
+    def unnamed(path: str | os.PathLike) -> list[str]:
+        if not state_names:
+            return []
+        try:
+            joints = ET.parse(path).getroot().iter("joint")
+        except (OSError, ET.ParseError):
+            return []
+        return [j.get("name") for j in joints
+                if j.get("type") in ("revolute", "continuous", "prismatic")
+                and j.get("name") not in set(state_names)]
+
     def load(path: str | os.PathLike, label: str):
         try:
-            return ArmModel.from_urdf(path), label
+            return ArmModel.from_urdf(path, locked_joints=unnamed(path) or None), label
         except UserError:
             raise
         except Exception as exc:  # noqa: BLE001 - pinocchio raises assorted errors
@@ -976,9 +993,10 @@ def plot_bag(bag_dir: str | os.PathLike, out_dir: str | os.PathLike | None = Non
     out = Path(out_dir) if out_dir is not None else bag_dir.with_name(bag_dir.name + "_plots")
     if urdf is not None and not Path(urdf).is_file():
         raise UserError(f"{urdf}: URDF file does not exist")
-    chosen = choose_model(bag_dir, urdf, None) if urdf is not None else None  # fail fast
     raw = read_raw(bag_dir, say, namespace)
-    model, source = chosen or choose_model(bag_dir, None, raw.urdf_text)
+    names = raw.states[0][1] if raw.states else ()
+    model, source = choose_model(bag_dir, urdf, None if urdf is not None else raw.urdf_text,
+                                 names)
     rec = build_recording(raw, model.joint_names)
     try:
         out.mkdir(parents=True, exist_ok=True)

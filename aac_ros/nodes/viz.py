@@ -30,7 +30,7 @@ Markers that have nothing to show (no plan yet, an empty plan after a clock rest
 one point) are sent with action DELETE. Joint states are not taken one callback per message:
 the newest is read when the timer fires (:class:`~aac_ros.nodes.common.LatestMessage`).
 
-Parameters: ``urdf_path`` ('' = the human arm), ``rate`` (Hz, default 30), ``trail_duration``
+Parameters: ``urdf_path`` ('' = ``/robot_description`` if published, else the human arm), ``locked_joints``, ``rate`` (Hz, default 30), ``trail_duration``
 (s, 2), ``line_width`` (m, 0.006), ``markers_topic``, ``joint_states_topic``, ``plan_topic``,
 ``goal_topic``, ``goal_point_topic``, ``plan_state_topic``, ``effort_limit_topic``; all
 read-only.
@@ -48,7 +48,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
-from aac_ros.nodes.common import (GOAL_QOS, LATCHED_QOS, STATE_QOS, declare, load_model, positive,
+from aac_ros.nodes.common import (GOAL_QOS, LATCHED_QOS, STATE_QOS, declare, declare_model, positive,
                                   run_node, set_stamp_ns, stamp_to_ns, steady_clock, topic_name,
                                   LatestMessage, non_negative)
 
@@ -70,7 +70,6 @@ class Viz(Node):
 
     def __init__(self) -> None:
         super().__init__(self.NODE_NAME)
-        urdf = declare(self, "urdf_path", "", "URDF of the arm ('' = config/human_arm.urdf)")
         rate = declare(self, "rate", 30.0, "marker rate, Hz (steady clock)", check=positive)
         self.trail_s = declare(self, "trail_duration", 2.0, "hand trail length, s of state "
                                "stamps", check=non_negative)
@@ -94,7 +93,8 @@ class Viz(Node):
 
         from aac_ros.core.markers import ArmMarkers
 
-        self.model = load_model(urdf)
+        self.model, source = declare_model(self)
+        urdf = self.get_parameter("urdf_path").value
         self.markers = ArmMarkers(self.model, urdf or None)
         self.frame = self.markers.root_frame
         self.q: np.ndarray | None = None
