@@ -14,6 +14,16 @@
     initial_positions: [0.3, 0.4, 0.0, 1.3, 0.0, 0.0, 0.0]
     friction: 0.0             # N m s/rad
     joint_limit_stop: true
+    # model mismatch and disturbances of the simulated arm (controller and planner keep the URDF)
+    mass_scale: []            # factor on each body's mass and inertia ([] = 1, one value = all)
+    payload_mass: 0.0         # kg, point mass at the hand
+    payload_offset: [0.0, 0.0, 0.0]  # m, from the hand frame, hand axes
+    coulomb_friction: []      # N m, Coulomb friction / stiction ([] = none, one value = all)
+    push_frames: []           # pushes: frame of each (e.g. hand)
+    push_forces: []           # pushes: 3 values each, N, world axes
+    push_torques: []          # pushes: 3 values each, N m, world axes ([] = none)
+    push_starts: []           # pushes: start, sim time s
+    push_durations: []        # pushes: duration, s
     lockstep_max_rate: 0.0    # lockstep ticks per wall second at most (0 = as fast as possible)
     lockstep_timeout: 0.2     # s (wall): re-publish the state if its command has not arrived
     lockstep_recorder_window: 200   # steps ahead of what a running recorder has written (0 = do not wait)

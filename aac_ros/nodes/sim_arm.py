@@ -112,6 +112,7 @@ class SimArm(Node):
                            check=non_negative)
         limit_stop = declare(self, "joint_limit_stop", True, "stiff spring-damper stop at the "
                              "URDF position limits")
+        mismatch = self._declare_mismatch()
         self.lockstep_timeout = declare(self, "lockstep_timeout", 0.2, "lockstep: re-publish "
                                         "the state when its command has not arrived after this "
                                         "long (wall), s", check=positive)
@@ -156,9 +157,15 @@ class SimArm(Node):
                          self.model.position_lower, self.model.position_upper)
         from aac_ros.core.simulate import Simulator
 
-        self.sim = Simulator(self.model, dt=self.dt, integrator=integrator, substeps=substeps,
-                             noise_c=noise_c, seed=seed, q0=q_init,
-                             joint_limit_stop=limit_stop, friction=friction)
+        try:
+            self.sim = Simulator(self.model, dt=self.dt, integrator=integrator,
+                                 substeps=substeps, noise_c=noise_c, seed=seed, q0=q_init,
+                                 joint_limit_stop=limit_stop, friction=friction, **mismatch)
+        except ValueError as exc:
+            raise UserError(f"{self.NODE_NAME}: {exc}") from None
+        if mismatch:
+            self.get_logger().info("the simulated arm differs from the URDF the controller uses: "
+                                   + ", ".join(f"{k}={v}" for k, v in mismatch.items()))
         self.effort_limit = np.asarray(self.model.effort_limit, float)
 
         # Preallocated buffers and the reused message (no per-tick allocation).
@@ -251,6 +258,48 @@ class SimArm(Node):
         self.get_logger().info(
             f"{self.mode} simulation of {n} joints ({', '.join(self.model.joint_names)}), "
             f"dt={self.dt:g} s, noise c={noise_c:g}, seed={seed}")
+
+    def _declare_mismatch(self) -> dict[str, Any]:
+        """Model mismatch and disturbances of the simulated arm (the controller and planner
+        keep the URDF): :class:`aac_ros.core.simulate.Simulator` options that differ from
+        their defaults."""
+        from aac_ros.core.simulate import Push
+
+        floats = {"kind": list, "item": float}
+        scale = declare(self, "mass_scale", [], "factor on each body's mass and inertia "
+                        "([] = 1; one value = every body; else one per joint)", **floats)
+        payload = declare(self, "payload_mass", 0.0, "point mass at the hand, kg",
+                          check=non_negative)
+        offset = declare(self, "payload_offset", [0.0, 0.0, 0.0], "payload position from the "
+                         "hand frame, m, hand axes", **floats)
+        coulomb = declare(self, "coulomb_friction", [], "Coulomb friction / stiction, N m "
+                          "([] = none; one value = every joint; else one per joint)", **floats)
+        frames = declare(self, "push_frames", [], "pushes: frame of each", kind=list, item=str)
+        forces = declare(self, "push_forces", [], "pushes: force, 3 values each, N, world "
+                         "axes", **floats)
+        torques = declare(self, "push_torques", [], "pushes: torque, 3 values each, N m, world "
+                          "axes ([] = none)", **floats)
+        starts = declare(self, "push_starts", [], "pushes: start, sim time s", **floats)
+        durations = declare(self, "push_durations", [], "pushes: duration, s", **floats)
+        out: dict[str, Any] = {}
+        if scale:
+            out["mass_scale"] = scale[0] if len(scale) == 1 else np.asarray(scale)
+        if payload:
+            out["payload_mass"] = payload
+            out["payload_offset"] = np.asarray(offset)
+        if coulomb:
+            out["coulomb_friction"] = coulomb[0] if len(coulomb) == 1 else np.asarray(coulomb)
+        k = len(frames)
+        if (len(forces), len(starts), len(durations)) != (3 * k, k, k) or (
+                torques and len(torques) != 3 * k):
+            raise UserError(f"{self.NODE_NAME}: pushes: push_frames ({k}) needs 3 push_forces, "
+                            "one push_starts and one push_durations value each (and 3 "
+                            "push_torques each, if any)")
+        if k:
+            out["pushes"] = [Push(frames[i], forces[3 * i:3 * i + 3], starts[i], durations[i],
+                                  torques[3 * i:3 * i + 3] if torques else (0.0, 0.0, 0.0))
+                             for i in range(k)]
+        return out
 
     def _publish_description(self) -> None:
         """The URDF text on ``/robot_description`` (std_msgs/String, transient local)."""
