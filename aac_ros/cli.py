@@ -27,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench soak": ("aac_ros.bench.soak:main", "long lockstep run: RSS, message loss (JSON)"),
     "experiment flash-hogan": ("aac_ros.experiments.flash_hogan:main",
                                "the paper's study: Table I, figures, Pareto fronts"),
+    "experiment robustness": ("aac_ros.experiments.robustness:main",
+                              "each controller under model mismatch and a push (JSON, figures)"),
     "bag info": ("aac_ros.bag.cli:info_main", "summarise a bag directory"),
     "bag repair": ("aac_ros.bag.cli:repair_main", "recover a killed recording: rewrite the .mcap index and metadata.yaml"),
     "bag plot": ("aac_ros.bag.plot:main", "PNG plots of a recorded run (joints vs plan, torques, hand path, per goal)"),

@@ -271,6 +271,8 @@ class Trial:
     unstable: bool
     hand: np.ndarray | None = None        # (steps+1, 3) or None when not kept
     q: np.ndarray | None = None
+    peak_torque: float = math.nan         # max |τ_j| over the trial, N·m
+    final_error: float = math.nan         # max_j |θ_j − ξ_j| at the trial's end, rad
 
 
 def trial_seed(base: int, purpose: str, noise_index: int, move_index: int, trial: int) -> int:
@@ -315,18 +317,21 @@ class TrialRunner:
     # ---------------------------------------------------------------- one trial
     def run(self, controller: str, move: Move, noise: float, seed: int, *,
             gains: Sequence[float] | None = None, q_scale: float = 1.0,
-            keep: bool = False, nograv: bool = True) -> Trial:
+            keep: bool = False, nograv: bool = True,
+            sim_options: dict | None = None) -> Trial:
         """Simulate one trial from rest at ``move.q_start``; ``gains`` for CTC kinds.
 
         ``keep``: keep the joint and hand paths; ``nograv``: also compute the energy without
-        gravity (NaN otherwise, saves the gravity evaluations during the gain search).
+        gravity (NaN otherwise, saves the gravity evaluations during the gain search);
+        ``sim_options``: model mismatch and disturbances of the simulated arm
+        (:class:`aac_ros.core.simulate.Simulator` keywords; the controllers keep the model).
         """
         from aac_ros.core.simulate import Simulator
 
         s, model = self.s, self.model
         n, steps, dt = model.n, move.steps, s.dt
         sim = Simulator(model, dt=dt, integrator=s.integrator, noise_c=noise, seed=seed,
-                        q0=move.q_start, v0=np.zeros(n))
+                        q0=move.q_start, v0=np.zeros(n), **(sim_options or {}))
         Q = np.empty((steps + 1, n))
         TAU = np.empty((steps, n))
         vmax = s.ctc["velocity_blowup"]
@@ -388,7 +393,9 @@ class TrialRunner:
             e_ng = math.nan
         hand = np.asarray(metrics.hand_path(model, Q)) if keep else None
         return Trial(controller, move.name, seed, noise, err, energy, e_ng,
-                     saturated / (steps * n), False, hand, Q if keep else None)
+                     saturated / (steps * n), False, hand, Q if keep else None,
+                     peak_torque=float(np.max(np.abs(TAU))),
+                     final_error=float(np.max(np.abs(Q[-1] - move.q_end))))
 
 
 def _sane(v: np.ndarray, vmax: float) -> bool:
