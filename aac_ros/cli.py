@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
                                "the paper's study: Table I, figures, Pareto fronts"),
     "experiment robustness": ("aac_ros.experiments.robustness:main",
                               "each controller under model mismatch and a push (JSON, figures)"),
+    "params": ("aac_ros.paramdoc:main", "every node's parameters from their declarations"),
     "bag info": ("aac_ros.bag.cli:info_main", "summarise a bag directory"),
     "bag repair": ("aac_ros.bag.cli:repair_main", "recover a killed recording: rewrite the .mcap index and metadata.yaml"),
     "bag plot": ("aac_ros.bag.plot:main", "PNG plots of a recorded run (joints vs plan, torques, hand path, per goal)"),

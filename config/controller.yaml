@@ -22,8 +22,8 @@
     stamp_confirm_ticks: 3        # states that confirm a restarted / jumped clock
     max_policy_horizon: 60.0      # s
     max_policy_start_delay: 15.0  # s after the newest state stamp
-    max_policy_gain: 1.0e6        # bound of |w2|
-    max_policy_feedforward: 1.0e9 # bound of |w1|, rad/s^2
+    max_policy_gain: 1000000.0    # bound of |w2|
+    max_policy_feedforward: 1000000000.0  # bound of |w1|, rad/s^2
     joint_states_topic: /joint_states
     command_topic: /effort_controller/commands
     policy_topic: /aac/policy

@@ -13,6 +13,7 @@
     discount: 0.0             # lambda, s (0 = none)
     max_horizon: 10.0         # s, last time + task window
     start_tolerance: 0.1      # s, accepted start in the past
+    max_start_delay: 10.0     # s, latest accepted start after now (later: start_too_late)
     plan_decimation: 10       # /aac/plan: every 10th step (10 ms)
     goal_topic: /aac/goal
     goal_point_topic: /aac/goal_point   # hand goals (geometry_msgs/PointStamped, root frame)

@@ -11,7 +11,7 @@
     noise_c: 0.0              # additive acceleration noise c (the paper uses 10)
     seed: 0
     # shoulder flexion/abduction/rotation, elbow flexion/pronation, wrist flexion/deviation (rad)
-    initial_positions: [0.3, 0.4, 0.0, 1.3, 0.0, 0.0, 0.0]
+    initial_positions: [0.3, 0.4, 0.0, 1.3, 0.0, 0.0, 0.0]  # overrides the default ([] = all zero)
     friction: 0.0             # N m s/rad
     joint_limit_stop: true
     # model mismatch and disturbances of the simulated arm (controller and planner keep the URDF)

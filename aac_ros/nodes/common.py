@@ -500,6 +500,20 @@ def set_attribute(obj: Any, attribute: str) -> Callable[[Any], None]:
     return lambda value: setattr(obj, attribute, value)
 
 
+def record_declaration(node: Node, name: str, default: Any, description: str, kind: type,
+                       item: type | None, runtime: bool) -> None:
+    """Keep what a parameter was declared with (``node.aac_declared``), the single source of
+    the parameter tables and of the checks of ``config/<node>.yaml``
+    (:mod:`aac_ros.paramdoc`)."""
+    if not hasattr(node, "aac_declared"):
+        node.aac_declared = []
+    ros_types = {float: "double", int: "integer", bool: "bool", str: "string"}
+    type_name = (f"{ros_types.get(item, 'string')}[]" if kind is list else
+                 ros_types.get(kind, kind.__name__))
+    node.aac_declared.append({"name": name, "type": type_name, "default": default,
+                              "description": description, "runtime": runtime})
+
+
 def declare(node: Node, name: str, default: Any, description: str, *,
             kind: type | None = None, item: type | None = None,
             check: Callable[[Any], str | None] | None = None,
@@ -566,6 +580,7 @@ def declare(node: Node, name: str, default: Any, description: str, *,
         kind = type(default) if not isinstance(default, tuple) else list
     if kind is list and item is None and default:
         item = type(default[0])
+    record_declaration(node, name, default, description, kind, item, on_change is not None)
     descriptor = ParameterDescriptor(
         description=description, read_only=on_change is None, dynamic_typing=True,
         additional_constraints="can change at run time" if on_change else

@@ -106,8 +106,13 @@ def declare_parameters(node: Node, table: dict[str, tuple[Any, str]]) -> dict[st
     """
     from rclpy.exceptions import ParameterException
 
+    from aac_ros.nodes.common import record_declaration
+
     values: dict[str, Any] = {}
     for name, (default, text) in table.items():
+        kind = list if isinstance(default, list) else type(default)
+        record_declaration(node, name, [] if isinstance(default, list) else default, text,
+                           kind, str if isinstance(default, list) else None, False)
         try:
             if isinstance(default, list):
                 param = node.declare_parameter(
