@@ -65,3 +65,21 @@ def test_robustness_quick_run(python, ros_env, tmp_path):
     for png in ("error_vs_mismatch.png", "push_hand_paths.png", "front_worst.png"):
         img = mpimg.imread(out / png)
         assert img.std() > 0.05, png                           # not a blank canvas
+
+
+def test_robustness_level_through_ros_agrees_with_in_process(python, ros_env, tmp_path):
+    """One level (payload 1 kg) through sim_arm (its mismatch parameters), planner and
+    controller processes in lockstep: the same errors and energies to 1 %."""
+    from aac_ros.experiments import through_ros
+
+    if through_ros.missing_modules():
+        pytest.skip(f"node stack not installed: {through_ros.missing_modules()}")
+    cfg = _tiny_config(tmp_path, midstep=True)
+    out = tmp_path / "rob"
+    r = subprocess.run([python, "-m", "aac_ros.cli", "experiment", "robustness", "--out",
+                        str(out), "--quick", "--config", str(cfg), "--through-ros"],
+                       env=ros_env, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    check = json.loads((out / "results.json").read_text())["through_ros_check"]
+    assert check["level"] == "payload 1 kg" and check["trials"] == 6
+    assert check["agree_within_1_percent"], check

@@ -131,6 +131,41 @@ class Robustness:
                         self.progress.advance(1, f"{label} {LABELS[kind]}")
             self.trials[label] = per
 
+    def check_through_ros(self, label: str) -> dict:
+        """The trials of level ``label`` again through the node stack (lockstep sim_arm with
+        the level's mismatch parameters, planner, controller; :mod:`through_ros`): the largest
+        relative difference of error and energy from the in-process trials."""
+        from aac_ros.experiments.flash_hogan import trial_seed
+        from aac_ros.experiments.through_ros import make_runner
+
+        row = next((r for r in self.levels if r[1] == label), None)
+        if row is None:
+            raise UserError(f"--through-ros: no level {label!r} (levels: "
+                            f"{', '.join(r[1] for r in self.levels)})")
+        runner = make_runner(self.model, self.s)
+        diffs = {"error": 0.0, "energy": 0.0}
+        count = 0
+        try:
+            for mi, move in enumerate(self.study.moves):
+                sim_opts = _options(row[3], move)
+                for j in range(self.s.eval_trials):
+                    seed = trial_seed(self.s.seed, "eval", 0, mi, j)
+                    for kind in CONTROLLERS:
+                        ros = runner.run(kind, move, NOISE_C, seed, gains=self.gains.get(kind),
+                                         keep=True, sim_options=sim_opts)
+                        ref = next(t for t in self.trials[label][kind]
+                                   if t.move == move.name and t.seed == seed)
+                        for key in diffs:
+                            a, b = getattr(ros, key), getattr(ref, key)
+                            diffs[key] = max(diffs[key], abs(a - b) / max(abs(b), 1e-300))
+                        count += 1
+                        self.progress.advance(1, f"through ROS: {label} {LABELS[kind]}")
+        finally:
+            runner.close()
+        return {"level": label, "trials": count,
+                "max_relative_difference": diffs,
+                "agree_within_1_percent": all(d <= 0.01 for d in diffs.values())}
+
     def results(self) -> dict:
         rng = np.random.default_rng(self.s.seed)
         out: dict[str, Any] = {"experiment": "robustness", "settings": {
@@ -291,6 +326,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="fewer levels, moves and trials")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--config", help="study settings (default config/flash_hogan.yaml)")
+    p.add_argument("--through-ros", nargs="?", const="payload 1 kg", metavar="LEVEL",
+                   help="also run one level's trials through the node stack (default "
+                        "'payload 1 kg') and compare with the in-process ones")
     ns = p.parse_args(list(argv) if argv is not None else None)
     try:
         ns.out.mkdir(parents=True, exist_ok=True)
@@ -300,10 +338,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.perf_counter()
     progress = Progress(1)
     exp = Robustness(ns.quick, ns.seed, ns.config, progress)
-    progress.total = exp.planned_units()
+    ros_trials = (len(exp.study.moves) * exp.s.eval_trials * len(CONTROLLERS)
+                  if ns.through_ros else 0)
+    progress.total = exp.planned_units() + ros_trials
     exp.run()
+    check = exp.check_through_ros(ns.through_ros) if ns.through_ros else None
     progress.close()
     res = exp.results()
+    if check is not None:
+        res["through_ros_check"] = check
     res["wall_s"] = time.perf_counter() - t0
     res["figures"] = figures(exp, res, ns.out)
     (ns.out / "results.json").write_text(json.dumps(_clean(res), indent=2) + "\n")
@@ -312,6 +355,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(table(res))
     for line in res["verdicts"]:
         print(line)
+    if check is not None:
+        d = check["max_relative_difference"]
+        print(f"through ROS ({check['level']}, {check['trials']} trials): error and energy "
+              f"within {d['error']:.2g} and {d['energy']:.2g} of the in-process trials")
     print(f"aac-ros experiment robustness: results in {ns.out} ({res['wall_s']:.0f} s)",
           file=sys.stderr)
     return 0

@@ -77,6 +77,32 @@ def _fmt_list(values: Sequence[float]) -> str:
     return "[" + ",".join(repr(float(v)) for v in values) + "]"
 
 
+def sim_params(options: dict | None) -> dict[str, str]:
+    """``sim_arm`` parameters for :class:`~aac_ros.core.simulate.Simulator` mismatch options
+    (``mass_scale``, ``payload_mass``/``payload_offset``, ``friction``, ``coulomb_friction``,
+    ``pushes``)."""
+    o = dict(options or {})
+    out: dict[str, str] = {}
+    for key in ("mass_scale", "coulomb_friction"):
+        if key in o:
+            out[key] = _fmt_list(np.atleast_1d(np.asarray(o.pop(key), float)))
+    for key in ("payload_mass", "friction"):
+        if key in o:
+            out[key] = repr(float(o.pop(key)))
+    if "payload_offset" in o:
+        out["payload_offset"] = _fmt_list(o.pop("payload_offset"))
+    pushes = list(o.pop("pushes", ()))
+    if pushes:
+        out["push_frames"] = "[" + ",".join(f"'{p.frame}'" for p in pushes) + "]"
+        out["push_forces"] = _fmt_list([f for p in pushes for f in p.force])
+        out["push_torques"] = _fmt_list([f for p in pushes for f in p.torque])
+        out["push_starts"] = _fmt_list([p.start for p in pushes])
+        out["push_durations"] = _fmt_list([p.duration for p in pushes])
+    if o:
+        raise ValueError(f"--through-ros: no sim_arm parameter for {sorted(o)}")
+    return out
+
+
 class _Procs:
     """Node processes of one trial; :meth:`stop` ends them (SIGINT, then SIGKILL)."""
 
@@ -189,13 +215,15 @@ class RosTrialRunner:
     # ---------------------------------------------------------------- one trial
     def run(self, controller: str, move: Any, noise: float, seed: int, *,
             gains: Sequence[float] | None = None, q_scale: float = 1.0, keep: bool = False,
-            nograv: bool = True) -> Any:
-        """One trial; through the node stack when ``keep`` (evaluation), else in-process."""
+            nograv: bool = True, sim_options: dict | None = None) -> Any:
+        """One trial; through the node stack when ``keep`` (evaluation), else in-process.
+        ``sim_options``: model mismatch of the simulated arm (:func:`sim_params`)."""
         if not keep:
             return self.local.run(controller, move, noise, seed, gains=gains, q_scale=q_scale,
-                                  keep=keep, nograv=nograv)
+                                  keep=keep, nograv=nograv, sim_options=sim_options)
         for _attempt in range(MAX_ATTEMPTS):
-            self._run_once(controller, move, noise, seed, gains, q_scale)
+            self._run_once(controller, move, noise, seed, gains, q_scale,
+                           sim_params(sim_options))
             if controller != "aac" or self._plan_entered_at_step0(move, q_scale):
                 break
             self.retries += 1      # the controller held at t = 0 (policy not there yet): redo
@@ -215,7 +243,8 @@ class RosTrialRunner:
                                  keep=True, nograv=nograv)
 
     def _run_once(self, controller: str, move: Any, noise: float, seed: int,
-                  gains: Sequence[float] | None, q_scale: float) -> None:
+                  gains: Sequence[float] | None, q_scale: float,
+                  mismatch: dict[str, str] | None = None) -> None:
         s = self.s
         steps = move.steps
         ctc = None if controller == "aac" else self.local.ctc_controller(controller, move, gains)
@@ -225,7 +254,8 @@ class RosTrialRunner:
             procs.start("sim_arm", {"mode": "lockstep", "noise_c": repr(float(noise)),
                                     "seed": str(int(seed)), "dt": repr(s.dt),
                                     "integrator": s.integrator, "lockstep_timeout": "0.5",
-                                    "initial_positions": _fmt_list(move.q_start)})
+                                    "initial_positions": _fmt_list(move.q_start),
+                                    **(mismatch or {})})
             if controller == "aac":
                 self._start_aac(procs, move, q_scale)
             ok = self.client.wait_until(lambda: self._max_k >= steps or procs.dead(), RUN_TIMEOUT)
