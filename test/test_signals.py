@@ -94,3 +94,36 @@ def test_signal_in_every_phase_ends_cleanly(command, phase, sig, ros_env, python
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     assert not left, f"processes left behind: {left}"
+
+
+def test_killed_up_leaves_no_node_behind(ros_env, python, tmp_path):
+    """``kill -9`` of ``aac-ros up``: its children get SIGTERM (parent-death signal), end, and
+    the recorder's bag is closed (readable metadata)."""
+    marker = f"AAC_SIGNAL_TEST={uuid.uuid4().hex}"
+    env = dict(ros_env)
+    env[marker.split("=")[0]] = marker.split("=")[1]
+    out = tmp_path / "run"
+    p = subprocess.Popen([python, "-m", "aac_ros.cli", "up", "--out", str(out)], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(p.stdout), daemon=True).start()
+    try:
+        end = time.monotonic() + 180.0
+        while not any("planner]: ready" in ln for ln in lines):
+            assert p.poll() is None and time.monotonic() < end, "".join(lines)
+            time.sleep(0.05)
+        assert len(_marked(marker)) >= 5        # up and its four nodes
+        p.kill()
+        p.wait(30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    end = time.monotonic() + 30.0
+    while _marked(marker) and time.monotonic() < end:
+        time.sleep(0.2)
+    left = _marked(marker)
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"processes left behind: {left}"
+    assert (out / "bag" / "metadata.yaml").is_file()
