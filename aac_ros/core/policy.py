@@ -29,6 +29,14 @@ A message with ``T = 0`` is a **cancel** (:meth:`Policy.cancel`): no rows; the c
 its plan and holds the posture it is in. The planner publishes one when its clock restarts,
 so that a late controller never receives the plan of an earlier run.
 
+A **re-plan** (planner parameter ``replan_rate``; :func:`~aac_ros.core.riccati.replan`) is the
+remaining part of a running plan, re-anchored at a measured state: the same plan id, start =
+the step m it was anchored at (``start + m·dt``), ``T − m`` steps, the rows of steps ``m … T−1``
+(:meth:`Policy.tail`, :func:`tail_array`). :class:`PolicyTracker` takes a policy with the plan
+id of its active plan and a start not before that plan's as a re-plan: the active plan runs on
+until the re-plan's start, then the re-plan takes over with the integral state θ̄ carried
+(θ̄ is a state of the plan, not of the message).
+
 ``layout.data_offset = H`` and ``layout.dim = [("step", T, T·n·C), ("joint", n, n·C),
 ("coefficient", C, C)]`` — the standard row-major MultiArray description of the block after the
 header.
@@ -135,6 +143,20 @@ class Policy:
     def step_index(self, t_ns: int) -> int:
         """Step k with ``t_k = start + k·dt`` nearest to ROS time ``t_ns`` (ns); may be < 0 or ≥ T."""
         return int(round((t_ns - self.start_ns) * 1e-9 / self.dt))
+
+    def tail(self, step: int, plan_id: Optional[int] = None) -> "Policy":
+        """The plan from step ``m = step`` on (a re-plan anchored at step m; module docstring).
+
+        Rows ``m … T−1`` (views), start ``start + m·dt`` (``round(m·dt·1e9)`` ns), the same
+        final target and, unless given, the same plan id. ValueError unless ``0 ≤ m < T``.
+        """
+        T, m = self.steps, int(step)
+        if not 0 <= m < T:
+            raise ValueError(f"step {step!r} is not in [0, {T}): no plan remains")
+        start_ns = self.start_ns + int(round(m * self.dt * 1e9))
+        return Policy(self.plan_id if plan_id is None else int(plan_id),
+                      start_ns // 1_000_000_000, start_ns % 1_000_000_000, self.dt,
+                      self.w1[m:], self.w2[m:], self.xi[m:], self.gate[m:], self.final_target)
 
     @classmethod
     def from_solution(cls, solution, xi: np.ndarray, final_target: np.ndarray, plan_id: int,
@@ -247,6 +269,37 @@ class Policy:
                    data[HEADER_FIXED:H].copy())
 
 
+def tail_array(data: np.ndarray, step: int) -> np.ndarray:
+    """The flat message of ``Policy.from_array(data).tail(step)``, straight from ``data``.
+
+    The header is copied with the start moved by ``m·dt`` and ``T`` replaced by ``T − m``; the
+    rows of steps ``m … T−1`` are one contiguous block of ``data`` (either layout), copied
+    as is: the re-plan's coefficients are bitwise those of the plan. For the planner's re-plans
+    (no parse, no per-row work: a copy of the remaining rows).
+
+    Raises
+    ------
+    ValueError
+        ``data`` has no rows or ``step`` is not in ``[0, T)``.
+    """
+    data = np.asarray(data, dtype=float)
+    if data.ndim != 1 or data.size < HEADER_FIXED:
+        raise ValueError(f"policy message too short ({data.size} values)")
+    n, T, C = int(data[5]), int(data[6]), int(data[7])
+    H = HEADER_FIXED + n
+    m = int(step)
+    if not 0 <= m < T or data.size != H + T * n * C:
+        raise ValueError(f"step {step!r} is not in [0, {T}) or the message is malformed")
+    start_ns = (int(data[2]) * 1_000_000_000 + int(data[3])
+                + int(round(m * float(data[4]) * 1e9)))
+    out = np.empty(H + (T - m) * n * C)
+    out[:H] = data[:H]
+    out[2], out[3] = divmod(start_ns, 1_000_000_000)
+    out[6] = T - m
+    out[H:] = data[H + m * n * C:]
+    return out
+
+
 class PolicyTracker:
     """Evaluates the active plan (or the holding regulator) for one joint state per tick.
 
@@ -259,7 +312,13 @@ class PolicyTracker:
       integral restarts at 0 whenever the held target changes and is clamped to
       ``±hold_integral_limit`` (anti-windup). ξ is the posture of the first state after a new
       plan arrived (until that plan starts), the plan's final target after it ended, and the
-      first posture seen with no plan ever or after :meth:`drop_plan`.
+      first posture seen with no plan ever or after :meth:`drop_plan`;
+    * re-plans (module docstring): a policy with the active plan's id and a start not before
+      its start waits until its start; on the first tick at or after it (step
+      ``k' = round((t − start')/dt) ≥ 0``) it replaces the active plan, θ̄ carried. On that tick
+      the replaced plan's command at the same state is evaluated too (the same kernel, θ̄ not
+      advanced): :attr:`swap_jump` = ``max_j |u_j − u_replaced_j|`` (0 exactly for a re-plan
+      that is the tail of the plan: the same rows at the same state), :attr:`u_replaced`.
 
     Everything is preallocated: :meth:`acceleration` allocates no arrays.
 
@@ -292,26 +351,73 @@ class PolicyTracker:
         self._u = np.zeros(self.n)
         self._hold_next_posture = False
         self.step = -1
+        # re-plans of the active plan (see the class docstring)
+        self._next: Optional[Policy] = None   # waiting for its start
+        self._u_replaced = np.zeros(self.n)
+        self._du = np.zeros(self.n)
+        self._compare = False
+        self.swapped = False         #: the last call swapped a re-plan in
+        self.swaps = 0               #: re-plans that took over
+        self.swap_delay_ns = 0       #: t − the re-plan's start at the last swap (ns)
+        self.swap_jump = 0.0         #: max |Δu| at the last swap (NaN: nothing to compare)
+        self.max_swap_jump = 0.0     #: the largest swap_jump so far (rad/s²)
 
-    def set_policy(self, policy: Policy) -> None:
+    def set_policy(self, policy: Policy) -> bool:
         """Make ``policy`` the active plan; its integral state starts at 0 (pre-empts any plan).
 
         Until the plan's start the tracker holds the posture of the next state it is given
         (the posture the new plan was made from), not the previous plan's target. A cancel
         (:attr:`Policy.is_cancel`) is :meth:`drop_plan`.
+
+        A **re-plan** of the active plan (the same plan id, a start not before the active
+        plan's) does not pre-empt it: it waits for its start, then takes over with θ̄ carried
+        (class docstring). Returns whether ``policy`` was taken as a re-plan.
         """
         if policy.n != self.n:
             raise ValueError(f"policy has {policy.n} joints, controller has {self.n}")
         if policy.is_cancel:
             self.drop_plan()
-            return
+            return False
+        active = self.policy
+        if (active is not None and policy.plan_id == active.plan_id
+                and policy.start_ns >= active.start_ns):
+            self._next = policy
+            return True
         self.policy = policy
+        self._next = None
         self._integral[:] = 0.0
         self._hold_next_posture = True
+        return False
+
+    @property
+    def u_replaced(self) -> np.ndarray:
+        """What the replaced plan commanded at the last swap's state (valid if ``swapped``)."""
+        return self._u_replaced
+
+    def _swap_if_due(self, t_ns: int, q: np.ndarray, v: np.ndarray) -> Optional[Policy]:
+        """Swap the waiting re-plan in if its start has come; returns the plan to track."""
+        nxt, old = self._next, self.policy
+        k = nxt.step_index(t_ns)
+        if k < 0:
+            return old
+        self._next = None
+        if k >= nxt.steps or old is None:   # over already (it ends with the plan): drop it
+            return old
+        k_old = old.step_index(t_ns)
+        self._compare = 0 <= k_old < old.steps
+        if self._compare:  # the replaced plan's command at this state: σ = 0, θ̄ not advanced
+            track_step(old.w1[k_old], old.w2[k_old], old.xi[k_old], 0.0, self.dt, q, v,
+                       self._x, self._u_replaced)
+        self.policy = nxt
+        self.swapped = True
+        self.swaps += 1
+        self.swap_delay_ns = t_ns - nxt.start_ns
+        return nxt
 
     def drop_plan(self) -> None:
         """Forget the active plan and hold the posture of the next state given (safe hold)."""
         self.policy = None
+        self._next = None
         self._has_hold_target = False
         self._hold_next_posture = False
 
@@ -326,7 +432,8 @@ class PolicyTracker:
 
         Returns a view of an internal buffer (valid until the next call).
         """
-        pol = self.policy
+        self.swapped = False
+        pol = self.policy if self._next is None else self._swap_if_due(t_ns, q, v)
         if pol is not None:
             k = pol.step_index(t_ns)
             if 0 <= k < pol.steps:
@@ -334,6 +441,8 @@ class PolicyTracker:
                 self.mode = "tracking"
                 track_step(pol.w1[k], pol.w2[k], pol.xi[k], float(pol.gate[k]), self.dt,
                            q, v, self._x, self._u)
+                if self.swapped:
+                    self._measure_swap()
                 return self._u
             if k >= pol.steps:               # plan finished: hold its final target
                 self.set_hold_target(pol.final_target)
@@ -344,6 +453,17 @@ class PolicyTracker:
         elif not self._has_hold_target:
             self.set_hold_target(q)
         return self._hold(q, v)
+
+    def _measure_swap(self) -> None:
+        if not self._compare:
+            self.swap_jump = float("nan")
+            return
+        du = self._du
+        np.subtract(self._u, self._u_replaced, out=du)
+        np.abs(du, out=du)
+        self.swap_jump = float(du.max())
+        if self.swap_jump > self.max_swap_jump:
+            self.max_swap_jump = self.swap_jump
 
     def _hold(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         self.mode = "holding"

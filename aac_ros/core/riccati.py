@@ -48,7 +48,8 @@ Three solvers, one contract:
 
 :func:`solve` picks the fastest applicable one. :func:`retarget` reuses the gains of a solution
 for a new target (the gains do not depend on ``y``, ``ω``, ``k``, ``c``): only the feed-forward
-pass runs again.
+pass runs again. :func:`replan` is the re-solve from a state measured at step m: neither pass
+depends on the state, so it is the tail of the solution (no sweep runs).
 """
 from __future__ import annotations
 
@@ -1387,6 +1388,106 @@ def retarget(solution: AACSolution, problem: Problem) -> AACSolution:
             c0 += h * np.sum(Pt * CC)
         const[t], w1[t] = c0, kff
     return AACSolution(h, n, w1, s, const, pr.gate, pr.k, _w2=w2, _P=P, _Quu=solution.Quu)
+
+
+def tail_problem(problem: Problem, step: int) -> Problem:
+    """The remaining problem of ``problem`` from step ``m = step`` on: steps ``m … T``.
+
+    Every stage quantity (``p``, ``q``, ``y``, ``ω``, ``k``, ``σ``) of steps ``k ≥ m`` and the
+    terminal data are those of ``problem``; dt, discount and noise are unchanged. Its step 0 is
+    the original step m, and its state is the original state ``x = [θ, θ̄, θ̇]`` — in particular
+    θ̄ keeps counting from the original plan's start (re-anchoring θ̄ at 0 would be a different
+    problem: see :func:`replan`). The cost of the tail is the original cost-to-go from m
+    divided by ``γ^m`` (a constant factor: the same minimiser). The arrays are views.
+
+    Raises
+    ------
+    ValueError
+        ``step`` not in ``[0, T)``.
+    """
+    T = problem.steps
+    m = int(step)
+    if not 0 <= m < T:
+        raise ValueError(f"step {step!r} is not in [0, {T}): nothing remains to re-plan")
+    if isinstance(problem, SeparableAACProblem):
+        return SeparableAACProblem(problem.dt, problem.n, problem.p[m:], problem.q[m:],
+                                   problem.y[m:], problem.omega[m:], problem.k[m:],
+                                   problem.gate[m:], problem.discount, problem.c, validate=False)
+    return AACProblem(problem.dt, problem.p[m:], problem.q[m:], problem.y[m:], problem.omega[m:],
+                      problem.k[m:], problem.gate[m:], problem.discount, problem.c, problem.g,
+                      problem.h, validate=False)
+
+
+def replan(solution: AACSolution, step: int) -> AACSolution:
+    r"""Re-plan from the state measured at step ``m = step``: the solution of
+    :func:`tail_problem` ``(problem, m)``, at no cost (no sweep runs).
+
+    **The law.** Receding-horizon (MPC) re-planning re-solves the remaining problem from the
+    measured state ``x̂_m = [θ̂_m, θ̄_m, θ̂̇_m]`` and applies its first controls. For this problem
+    nothing in the sweep depends on the state:
+
+    * the gains ``w2_k = −Quu_k⁻¹ Qux_k`` and ``P_k`` come from the Riccati recursion over
+      ``p``, ``q``, ``σ``, γ and the noise (``g``, ``h``) only;
+    * the feed-forward ``w1_k = Quu_k⁻¹ qu_k`` and ``s_k``, ``c_k`` from the affine pass over
+      the targets ``y``, ``ω``, the drift ``k = −σ[0; ξ; 0]`` and ``c`` (see the module
+      docstring) — the initial state x₀ never enters: it only selects which value ``V_0(x₀)``
+      and which expected trajectory are realised.
+
+    Both recursions run backwards from T, and for the steps ``k ≥ m`` they read only data of
+    steps ``≥ m``. The tail problem therefore has, exactly (bit for bit with the same solver),
+
+    .. math::
+        w1'_j = w1_{m+j},\quad w2'_j = w2_{m+j},\quad P'_j = P_{m+j},\quad
+        s'_j = s_{m+j},\quad c'_j = c_{m+j},\qquad 0 \le j \le T - m,
+
+    whatever ``x̂_m`` is, and the re-planned control ``u = w1'_0 + w2'_0 x̂_m`` is the
+    control the original policy already gives at ``x̂_m`` (Bellman's principle of optimality:
+    the time-varying affine law is the closed-loop optimum from every state; MPC with the exact
+    model reproduces it). Hence: with no disturbance the re-planned policy gives the original
+    commands; after a perturbation it gives the original policy's commands too — it cannot
+    reach the target with a smaller error, since the original policy already minimises the
+    expected cost from the perturbed state.
+
+    **What re-planning can change** is what the law above keeps fixed: the targets or weights
+    (a new goal: :func:`retarget` / :func:`solve`), the horizon, the model (a drift ``k``
+    estimated from measurements: :func:`retarget`), or the origin of the integral state.
+    Re-anchoring θ̄ at 0 at step m (as a new plan does) changes the commands by
+    ``Δu_k = −K_{θ̄,k} θ̄_m`` at the re-plan step (``K_{θ̄}`` the gains on θ̄, ``w2_k = −K_k``):
+    it forgives the tracking error integrated so far, i.e. optimises another cost; with the
+    paper's ``p_integral = 500`` the effect on the final error is below 1e-7 rad. The exact
+    re-plan keeps θ̄ counting (the controller carries it across the swap).
+
+    Parameters
+    ----------
+    solution : AACSolution
+        The solved plan (T steps).
+    step : int
+        m, the step of the measured state, ``0 ≤ m < T``.
+
+    Returns
+    -------
+    AACSolution
+        The plan of the remaining ``T − m`` steps (arrays are views of ``solution``'s).
+    """
+    T = solution.steps
+    m = int(step)
+    if not 0 <= m < T:
+        raise ValueError(f"step {step!r} is not in [0, {T}): nothing remains to re-plan")
+    src = solution._P_source
+    if solution._P is None and src is not None:
+        # the coupled kernel's lazy P: the same sweep over the tail's arrays fills it
+        h, gamma, p, q, y, omega, k, gate, CC, p_active, small = src
+        src = (h, gamma, p[m:], q[m:], y[m:], omega[m:], k[m:], gate[m:], CC, p_active[m:],
+               small)
+    else:
+        src = None
+    sl = (lambda a: None if a is None else a[m:])
+    return AACSolution(
+        solution.dt, solution.n, solution.w1[m:], solution.s[m:], solution.const[m:],
+        solution.gate[m:], sl(solution._k), _w2=sl(solution._w2), _P=sl(solution._P),
+        K_joint=sl(solution.K_joint), P_joint=sl(solution.P_joint), _Quu=sl(solution._Quu),
+        _P0=solution._P0 if m == 0 else None,
+        _P_source=src, _k_joint=sl(solution._k_joint), _numpy=solution._numpy)
 
 
 # --------------------------------------------------------------------------------------------

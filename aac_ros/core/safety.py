@@ -17,7 +17,10 @@ What it trusts, and what it does otherwise (README "Safety"):
   controller's, horizon, every gain and feed-forward finite and bounded, every target inside
   the URDF limits) and :func:`check_policy_time` (its start at most ``max_policy_start_delay``
   after the controller's time, the newest trusted stamp; not already over). A rejected
-  policy never replaces the active one.
+  policy never replaces the active one. A **re-plan** (the plan id of a plan taken before;
+  :mod:`aac_ros.core.policy`) is handed to the tracker, which swaps it in at its start; a
+  re-plan of a plan that is over, or that a fault dropped, is not taken and not an error
+  (counted in :attr:`SafeController.ignored_replans`): a fault ends the move.
 
 **Fault** — an untrusted state, a clock restart or leap, a non-finite torque, an exception:
 the active plan is dropped, the sample gets no command, :attr:`SafeController.fault` holds
@@ -312,6 +315,10 @@ class SafeController:
         self.last_policy_error = ""
         self._pending: Optional[Policy] = None
         self._seen: OrderedDict[tuple[int, int], None] = OrderedDict()
+        self._lineage = -1   # plan id of the newest plan taken (its re-plans keep the id)
+        self._void: OrderedDict[int, None] = OrderedDict()  # plan ids a fault dropped
+        self.replans = 0          # re-plans taken (swapped in at their start by the tracker)
+        self.ignored_replans = 0  # re-plans of a plan that is over or was dropped by a fault
 
     # ---- policies ---------------------------------------------------------------------------
     def parse_policy(self, data) -> Policy:
@@ -339,6 +346,8 @@ class SafeController:
         key = (policy.plan_id, policy.start_ns)
         if key in self._seen and not policy.is_cancel:
             return None  # the same plan delivered again (transient local): already handled
+        if self._ignored_replan(policy):
+            return None
         if self.gate.last_ns >= 0:  # a timeline: check the time now, so that a policy
             try:                     # that fails it never displaces a good one waiting
                 check_policy_time(policy, self.gate.last_ns, self.limits)
@@ -361,15 +370,31 @@ class SafeController:
         self.last_policy_error = f"{exc.reason}: {exc}"
         return self.last_policy_error
 
+    def _ignored_replan(self, policy: Policy) -> bool:
+        """Whether ``policy`` is a re-plan not to take: of a plan a fault dropped, or over."""
+        if policy.is_cancel:
+            return False
+        pid = policy.plan_id
+        over = (pid == self._lineage and self.gate.last_ns >= 0 and policy.start_ns
+                + int(round(policy.steps * policy.dt * 1e9)) <= self.gate.last_ns)
+        if pid in self._void or over:
+            self.ignored_replans += 1
+            return True
+        return False
+
     def _activate_pending(self) -> Optional[str]:
         policy, self._pending = self._pending, None
+        if self._ignored_replan(policy):
+            return None
         try:
             check_policy_time(policy, self.gate.last_ns, self.limits)
         except PolicyRejected as exc:
             return self._reject_policy(exc)
         except Exception as exc:  # noqa: BLE001 - a policy that breaks the check is rejected
             return self._reject_policy(PolicyRejected("malformed", f"{type(exc).__name__}: {exc}"))
-        self.tracker.set_policy(policy)
+        self.activated_replan = self.tracker.set_policy(policy)
+        self.replans += self.activated_replan
+        self._lineage = policy.plan_id if not policy.is_cancel else -1
         self.policies += 1
         self.activated = policy
         return None
@@ -396,6 +421,7 @@ class SafeController:
         if self.fault:  # trusted data again: leave the safe state by holding this posture
             self.fault = self.fault_text = ""
         self.policy_error = self.activated = None
+        self.activated_replan = False
         if self._pending is not None:
             self.policy_error = self._activate_pending()
         try:
@@ -418,6 +444,7 @@ class SafeController:
     #: policy that became active, during this call (else None)
     policy_error: Optional[str] = None
     activated: Optional[Policy] = None
+    activated_replan: bool = False  #: ... and it was a re-plan of the active plan
 
     def fail(self, reason: str, text: str) -> None:
         """Enter the safe state from outside (e.g. the node's callback failed): see
@@ -425,7 +452,15 @@ class SafeController:
         self._enter_fault(reason, text)
 
     def _enter_fault(self, reason: str, text: str) -> None:
-        """Drop the plan (and one waiting to start); report once per fault (not per sample)."""
+        """Drop the plan (and one waiting to start); report once per fault (not per sample).
+
+        Their plan ids become void: later re-plans of them are not taken (a fault ends the move).
+        """
+        for p in (self.tracker.policy, self._pending):
+            if p is not None and not p.is_cancel:
+                self._void[p.plan_id] = None
+        while len(self._void) > self.SEEN_POLICIES:
+            self._void.popitem(last=False)
         self.tracker.drop_plan()
         self._pending = None
         self._have_command = False
