@@ -224,3 +224,28 @@ def test_through_ros_equals_in_process(python, ros_env, tmp_path):
         assert (a["controller"], a["seed"]) == (b["controller"], b["seed"])
         for key in ("error_rad2s", "energy", "energy_nograv"):
             assert float(a[key]) == pytest.approx(float(b[key]), rel=1e-5), (a, b)
+
+
+def test_claim_intervals_give_verdicts_from_bootstrap_intervals():
+    """holds / does not hold / undetermined from the 95 % interval of a ratio of means, with
+    the (move, seed) units resampled together for every controller."""
+    from aac_ros.experiments.flash_hogan import Trial, claim_intervals
+
+    rng = np.random.default_rng(3)
+
+    def trials(kind, energy, error):
+        return [Trial(kind, f"m{i % 3}", i, 1.0, float(err), float(en), math.nan, 0.0, False)
+                for i, (en, err) in enumerate(zip(energy, error))]
+
+    n = 60
+    base = rng.lognormal(0.0, 0.3, n)
+    out = claim_intervals({
+        "aac": trials("aac", base, base),
+        "ctc": trials("ctc", 3.0 * base * rng.lognormal(0, 0.1, n), 0.5 * base),
+        "ctc_mj": trials("ctc_mj", base * rng.lognormal(0, 0.3, n), 0.9 * base),
+    }, seed=1)
+    c = out["aac_less_energy_than_ctc"]
+    assert c["ci95"][0] < c["value"] < c["ci95"][1] and c["verdict"] == "holds"
+    assert out["aac_less_error_than_ctc"]["verdict"] == "does not hold"      # CTC: half the error
+    assert out["aac_less_energy_than_ctc_mj"]["verdict"] == "undetermined"   # ratio ~1, noisy
+    assert out["aac_error_within_2x_of_ctc_mj"]["verdict"] == "holds"        # 0.9 > 0.5

@@ -711,6 +711,7 @@ class Study:
                                             k: [(r.error, r.energy) for r in grid_hist[k].history
                                                 if r.ok and math.isfinite(r.error)]
                                             for k in ("ctc", "ctc_mj")}),
+                                        "claims_ci": claim_intervals(level_trials, s.seed),
                                         "pareto_aac": pts}
         main_key = f"{s.noise_levels[0]:g}"
         return {
@@ -722,6 +723,47 @@ class Study:
             "versions": versions(),
             "runtime_s": time.perf_counter() - t_start,
         }
+
+
+#: Claims on ratios of mean measures, tested with a bootstrap interval: (name, numerator
+#: controller, denominator controller, measure, threshold: the claim is ratio > threshold).
+RATIO_CLAIMS = (
+    ("aac_less_energy_than_ctc", "ctc", "aac", "energy", 1.0),
+    ("aac_less_energy_than_ctc_mj", "ctc_mj", "aac", "energy", 1.0),
+    ("aac_less_error_than_ctc", "ctc", "aac", "error", 1.0),
+    ("aac_less_error_than_ctc_mj", "ctc_mj", "aac", "error", 1.0),
+    ("aac_error_within_2x_of_ctc_mj", "ctc_mj", "aac", "error", 0.5),
+)
+
+
+def claim_intervals(trials: dict[str, list[Trial]], seed: int = 0, n: int = 2000) -> dict:
+    """Each :data:`RATIO_CLAIMS` ratio of means with a 95 % bootstrap interval over the
+    evaluation units (move, seed) — resampled together for every controller, since they share
+    the seeds — and a verdict: "holds" (the interval lies above the threshold), "does not
+    hold" (below it) or "undetermined" (it straddles it)."""
+    keys = sorted({(t.move, t.seed) for t in trials["aac"]})
+    index = {k: i for i, k in enumerate(keys)}
+    values: dict[tuple[str, str], np.ndarray] = {}
+    for kind, trs in trials.items():
+        for measure in ("energy", "error"):
+            v = np.full(len(keys), np.nan)
+            for t in trs:
+                if not t.unstable:
+                    v[index[(t.move, t.seed)]] = getattr(t, measure)
+            values[(kind, measure)] = v
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, len(keys), size=(n, len(keys)))
+    out: dict[str, Any] = {}
+    for name, num, den, measure, threshold in RATIO_CLAIMS:
+        a, b = values[(num, measure)], values[(den, measure)]
+        ratio = float(np.nanmean(a) / np.nanmean(b))
+        boot = np.nanmean(a[picks], axis=1) / np.nanmean(b[picks], axis=1)
+        lo, hi = (float(x) for x in np.nanpercentile(boot, [2.5, 97.5]))
+        verdict = ("holds" if lo > threshold else "does not hold" if hi < threshold
+                   else "undetermined")
+        out[name] = {"ratio": f"{measure} {LABELS[num]} / {LABELS[den]}", "value": ratio,
+                     "ci95": [lo, hi], "threshold": threshold, "verdict": verdict}
+    return out
 
 
 def front_energy_at(front: list[dict], error: float) -> float | None:
@@ -1175,6 +1217,11 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"energy CTC/AAC {cl['energy_ratio_ctc_over_aac']:.3g}, "
           f"CTC_MJ/AAC {cl['energy_ratio_ctc_mj_over_aac']:.3g}; wrote {out}/"
           f"{{results.json, table1.md, trials.csv, {', '.join(figs)}}}")
+    for key, level in results["by_noise"].items():
+        for name, cl in level.get("claims_ci", {}).items():
+            print(f"flash-hogan: c = {key}: {name}: {cl['ratio']} = {cl['value']:.3g} "
+                  f"[{cl['ci95'][0]:.3g}, {cl['ci95'][1]:.3g}] vs {cl['threshold']:g}: "
+                  f"{cl['verdict']}")
     return 0
 
 
