@@ -26,11 +26,12 @@ setup(
         "numba>=0.59",
         "threadpoolctl",
         "matplotlib",
+        "rosbags",          # the benchmarks count what a bag holds with an independent reader
     ],
     extras_require={
         # Everything a fresh (non-ROS) machine needs; on a ROS machine these come from rosdep.
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces", "pin==4.1.0"],
-        "test": ["pytest", "hypothesis", "rosbags", "example-robot-data",
+        "test": ["pytest", "hypothesis", "example-robot-data", "catkin_pkg",
                  "colcon-common-extensions", "ros-jazzy-ament-package"],
     },
     zip_safe=True,
