@@ -25,15 +25,14 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>pinocchio</exec_depend>
-  <exec_depend>python3-mcap-pip</exec_depend>
   <exec_depend>python3-numba</exec_depend>
-  <exec_depend>python3-threadpoolctl</exec_depend>
+  <!-- no rosdep key (rosdistro, 2026-08): mcap, threadpoolctl; test: example-robot-data.
+       pip install mcap threadpoolctl example-robot-data (README, "On a ROS 2 Jazzy machine") -->
   <exec_depend>python3-rosbags-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
   <test_depend>python3-catkin-pkg</test_depend>
-  <test_depend>example-robot-data</test_depend>
 
   <export>
     <build_type>ament_python</build_type>
