@@ -114,7 +114,7 @@ from aac_ros.nodes.common import (DIAG_QOS, ERROR, GOAL_QOS, LATCHED_QOS, OK, ST
                                   stamp_to_ns, steady_clock, topic_name)
 
 ACK_NAME = "aac_ros/planner/goal"
-SLOW_SOLVE_S = 0.02  #: a goal for "now" solved slower than this starts when published
+SLOW_SOLVE_S = 0.02  #: a goal solved slower than this whose start passed starts when published
 #: Delay (s, steady clock) of the one-shot goal timer: a goal callback that finds nothing
 #: pending starts it, it answers what is pending then (the goals queued behind that one too).
 GOAL_DELAY_S = 0.001
@@ -404,10 +404,11 @@ class Planner(Node):
             t0 = time.perf_counter()
             solution, policy, msg = self._solve(goal, p.seq, start_ns)
             t1 = time.perf_counter()
-            if not stamp_to_ns(p.msg.header.stamp) and t1 - t0 > SLOW_SOLVE_S:
-                # "now" is when the plan goes out: after a slow solve (the numpy sweep while
-                # the kernels compile) the controller would otherwise enter it late, or find
-                # it over; the arm holds the posture it was planned from meanwhile
+            if t1 - t0 > SLOW_SOLVE_S:
+                # a start ("now", or a given time) that passed during a slow solve (the numpy
+                # sweep while the kernels compile) becomes the time the plan goes out: the
+                # controller would otherwise enter it late, or find it over; the arm holds the
+                # posture it was planned from meanwhile
                 later_ns, _ = self._check_clock()
                 if later_ns > start_ns:
                     start_ns = later_ns
