@@ -72,6 +72,10 @@ def test_nodes_take_the_model_from_robot_description(ros_env, tmp_path):
                       log_dir=tmp_path, env=ros_env, label="sim")
     procs = [sim]
     try:
+        end = time.monotonic() + 120      # the sim publishes /robot_description once it is up
+        while "lockstep simulation" not in sim.stderr():
+            assert sim.alive() and time.monotonic() < end, sim.stderr()
+            time.sleep(0.1)
         planner = NodeProcess("planner", {"use_sim_time": True, "locked_joints": locked},
                               log_dir=tmp_path, env=ros_env, label="planner")
         procs.append(planner)
