@@ -23,3 +23,4 @@
     plan_topic: /aac/plan
     diagnostics_rate: 1.0
     delivery_timeout: 1.0     # s: wait for every reader to acknowledge the previous policy/plan
+    replan_rate: 0.0          # Hz of ROS time: re-plan from the newest joint state during a move (0 = off)

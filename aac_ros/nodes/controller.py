@@ -42,6 +42,17 @@ and the callback time (to after the publish) are kept in ring buffers; medians a
 ``/diagnostics`` (``compute_*_us``, ``callback_*_us``). No callback exception ends the node:
 one in the state callback is a fault (``internal_error``), one elsewhere is logged.
 
+Re-plans (planner ``replan_rate``; :mod:`aac_ros.core.policy`): a policy with the active
+plan's id and a later start is swapped in at its start, θ̄ carried (not logged, unlike a new
+plan). At each swap the torque the replaced plan would have sent for the same state is
+computed too (a second :class:`~aac_ros.core.model.TorqueMap`); diagnostics:
+``replans_taken`` (swaps), ``replans_received``, ``replans_ignored`` (of a plan that is over
+or that a fault dropped), ``replans_within_10ms`` (swaps at most 10 ms of ROS time after the
+state the re-plan was anchored at), ``replan_delay_median_ms`` / ``_p99_ms`` (that delay),
+``replan_accel_jump_max`` (rad/s²) and ``replan_torque_jump_max_nm`` (the largest
+``max_j |τ_j − τ_replaced_j|`` at a swap; 0 for the planner's re-plans, which are the
+plan's own rows).
+
 With ``wait_for_plan`` the controller sends nothing until its first plan is taken (states
 before it are counted as ``waiting_states``), as a ros2_control forward controller sends nothing
 before its first command.
@@ -195,6 +206,12 @@ class Controller(Node):
         self.tracker = PolicyTracker(n, K, dt=dt, hold_integral_limit=hlim)
         self.torque = TorqueMap(self.model, limits.effort, midstep_dt=dt if midstep else 0.0)
         self.safe = SafeController(self.tracker, self.torque, limits, on_fault=self._on_fault)
+        # re-plan swaps: the replaced plan's torque at the same state, delays (ROS time)
+        self._jump_torque = TorqueMap(self.model, limits.effort, midstep_dt=dt if midstep else 0.0)
+        self._swap_delay_ns = np.zeros(RING, dtype=np.int64)
+        self._swaps_seen = 0
+        self.replans_within_10ms = 0
+        self.replan_torque_jump_max = 0.0
 
         # Preallocated per-tick state.
         # /joint_states are read from their CDR bytes (aac_ros.cdr), in URDF order; the
@@ -244,6 +261,7 @@ class Controller(Node):
     # ---- runtime parameters -------------------------------------------------------------------
     def _set_effort_scale(self, scale: float) -> None:
         self.safe.set_effort_limit(np.asarray(self.model.effort_limit, float) * scale)
+        self._jump_torque.set_effort_limit(np.asarray(self.model.effort_limit, float) * scale)
 
     def _set_state_timeout(self, timeout: float) -> None:
         timer = self.create_timer(timeout / 4.0, self._watchdog, clock=steady_clock())
@@ -315,11 +333,13 @@ class Controller(Node):
             tau = safe.command(t_ns, self._q, self._v)
             if safe.policy_error:
                 self._report_policy_rejected(safe.policy_error)
-            elif safe.activated is not None:
+            elif safe.activated is not None and not safe.activated_replan:
                 self._log_plan(safe.activated)
             if tau is None:  # fault: nothing is sent for this state (reported by _on_fault)
                 self.unanswered += 1
                 return
+            if self.tracker.swaps != self._swaps_seen:
+                self._note_swap(tau)
             cmd = self._cmd
             np.take(tau, self._cmd_order, out=cmd.values)
             cmd.set_data_offset(stamp_key_ns(t_ns))
@@ -338,6 +358,27 @@ class Controller(Node):
         self._compute_ns[slot] = t1 - t0
         self._callback_ns[slot] = time.perf_counter_ns() - t0
         self.ticks += 1
+
+    def _note_swap(self, tau: np.ndarray) -> None:
+        """A re-plan took over on this tick: its delay and the torque jump (100 Hz, not 1 kHz)."""
+        tr = self.tracker
+        self._swaps_seen = tr.swaps
+        delay = tr.swap_delay_ns
+        self._swap_delay_ns[(tr.swaps - 1) % RING] = delay
+        self.replans_within_10ms += delay <= 10_000_000
+        if tr.swap_jump == tr.swap_jump:  # the replaced plan had a step here (not NaN)
+            old = self._jump_torque(self._q, self._v, tr.u_replaced)
+            jump = float(np.max(np.abs(tau - old)))
+            if not jump <= self.replan_torque_jump_max:
+                self.replan_torque_jump_max = jump
+
+    def replan_delay_ms(self) -> tuple[float, float]:
+        """Median and p99 (ms of ROS time) of anchor state → swap over the last swaps."""
+        k = min(self.tracker.swaps, RING)
+        if k == 0:
+            return float("nan"), float("nan")
+        d = self._swap_delay_ns[:k] * 1e-6
+        return float(np.median(d)), float(np.percentile(d, 99))
 
     def _log_plan(self, policy) -> None:
         if policy.is_cancel:
@@ -418,6 +459,7 @@ class Controller(Node):
         self._sim_time.update()
         med, p99 = self.compute_stats_us()
         cb_med, cb_p99 = self.compute_stats_us(publish=True)
+        d_med, d_p99 = self.replan_delay_ms()
         safe = self.safe
         policy = self.tracker.policy
         if policy is not None:
@@ -454,6 +496,12 @@ class Controller(Node):
             "cpu_affinity": ",".join(map(str, self.cpu_affinity)) or "all",
             "policies": safe.policies, "bad_policies": safe.rejected_policies,
             "last_policy_error": safe.last_policy_error,
+            "replans_taken": self.tracker.swaps, "replans_received": safe.replans,
+            "replans_ignored": safe.ignored_replans,
+            "replans_within_10ms": self.replans_within_10ms,
+            "replan_delay_median_ms": d_med, "replan_delay_p99_ms": d_p99,
+            "replan_accel_jump_max": self.tracker.max_swap_jump,
+            "replan_torque_jump_max_nm": self.replan_torque_jump_max,
         })
 
 

@@ -79,12 +79,31 @@ then the goal is validated and planned as a one-point joint goal. Acknowledged l
 with ``goal_id`` = ``point-<k>`` (k = 1, 2, … per planner) and the target in ``hand_target``;
 extra rejection codes ``unknown_frame`` and ``unreachable``.
 
+Re-planning (``replan_rate`` Hz, 0 = off, the default): during a move the planner re-plans
+from the newest joint state about ``replan_rate`` times per second of ROS time (a steady-clock
+timer polls at twice the rate; a re-plan is due when the state's step passed the next point
+of the grid ``k·P``, ``P = round(1/(replan_rate·dt))`` steps). The law
+(:func:`aac_ros.core.riccati.replan`, docs/math.md "Re-planning"): neither the gains nor the
+feed-forward depend on the state, so the re-solve of the remaining problem from the state
+measured at step m is the tail of the plan, and no sweep runs: the re-plan is the plan's
+message with the rows of steps ``m … T−1`` (:func:`aac_ros.core.policy.tail_array`), the
+same plan id, start = step m (``start + m·dt``), ``T − m`` steps. The controller swaps it in
+at its start with θ̄ carried (:class:`~aac_ros.core.policy.PolicyTracker`): the commands do not
+change, bit for bit. A re-plan is published only when every reader acknowledged the previous
+policy (no delivery wait: otherwise it is skipped, ``replans_skipped``), and none in the last
+P steps of a plan. Diagnostics: ``replans``, ``replans_skipped``, ``replan_latency_median_ms``
+/ ``replan_latency_p99_ms`` (state read → policy published, last 4096 re-plans),
+``replan_deviation_rad`` (max over the joints of the measured angle minus the plan's expected
+trajectory at the last re-plan, ``replan_deviation_max_rad`` the largest so far). ``/aac/plan``
+is not re-published.
+
 Parameters that can change at run time (``ros2 param set``; checked as at start-up, a bad
 value is refused with a reason; they apply from the next goal on): ``p_angle``,
 ``p_integral``, ``p_velocity``, ``q`` (validated together as
 :meth:`~aac_ros.core.riccati.ReachWeights.validate`), ``task_window``, ``noise_c``,
 ``discount``, ``max_horizon``, ``start_tolerance``, ``max_start_delay``, ``plan_decimation``,
-``point_goal_duration``, ``delivery_timeout``. All others (``urdf_path``, ``dt``, the topics,
+``point_goal_duration``, ``delivery_timeout``, ``replan_rate`` (from the next timer tick).
+All others (``urdf_path``, ``dt``, the topics,
 ``diagnostics_rate``, and rclpy's ``use_sim_time``) are read-only: restart the node to change
 them (:func:`aac_ros.nodes.common.declare`).
 """
@@ -143,6 +162,41 @@ class _Pending:
     goal_id: str
     msg: Any
     extra: dict | None = None
+
+
+@dataclass
+class _Lineage:
+    """The running plan, for its re-plans (module docstring "Re-planning").
+
+    Attributes
+    ----------
+    plan_id, start_ns, steps
+        The plan's id, start (ns of ROS time) and T.
+    data
+        Its flat ``/aac/policy`` message (re-plans are tails of it).
+    expected
+        ``(T+1, n)`` expected angles from the state it was planned from (None until computed).
+    next_step
+        The grid step from which the next re-plan is due.
+    """
+
+    plan_id: int
+    start_ns: int
+    steps: int
+    data: np.ndarray
+    expected: np.ndarray | None = None
+    next_step: int = 0
+
+
+#: Re-plan latencies kept for the diagnostics' median and p99.
+REPLAN_RING = 4096
+
+
+def replan_range(dt: float):
+    """Check of ``replan_rate``: in ``[0, 1/dt]`` Hz (at most one re-plan per step)."""
+    top = 1.0 / dt
+    return lambda v: None if 0.0 <= v <= top else (f"must be in [0, {top:g}] Hz (0 = off; at "
+                                                   "most one re-plan per step dt)")
 
 
 class Planner(Node):
@@ -204,6 +258,12 @@ class Planner(Node):
                                        "start after now, s (later: start_too_late)",
                                        check=non_negative,
                                        on_change=set_attribute(self, "max_start_delay"))
+        replan_rate = declare(self, "replan_rate", 0.0, "receding-horizon re-planning during a "
+                              "move, Hz of ROS time (0 = off): the remaining plan re-anchored "
+                              "at the newest joint state, published with the same plan id and "
+                              "start = that state's step (the gains and feed-forward do not "
+                              "depend on the state: the commands stay the same)",
+                              check=replan_range(self.dt), on_change=self._set_replan_rate)
 
         from aac_ros.core.riccati import BackgroundWarmUp, ReachWeights
 
@@ -230,6 +290,14 @@ class Planner(Node):
         self._pending: list[_Pending] = []  # goals received, not answered yet
         self._clock_ns = -1                  # the ROS clock when last read (back = restart)
         self._latched_plan = False           # a plan (not a cancel) is latched on the topics
+        self._lineage: _Lineage | None = None  # the running plan (re-plans)
+        self.replans = 0
+        self.replans_skipped = 0             # previous policy not acknowledged yet, bad state
+        self.replan_deviation = float("nan")
+        self.replan_deviation_max = 0.0
+        self._replan_latency = np.zeros(REPLAN_RING)
+        self._replan_timer = None
+        self._replan_steps = 0
 
         # one planner per policy topic: another one running in the domain is refused
         refuse_second_stack(self, policy_topic, Float64MultiArray, "planner",
@@ -255,6 +323,7 @@ class Planner(Node):
         self._goal_timer = self.create_timer(GOAL_DELAY_S, self._answer_goals,
                                              clock=steady_clock())
         self._goal_timer.cancel()  # one-shot: started by a goal callback (_queue)
+        self._set_replan_rate(replan_rate)
         self.get_logger().info(f"ready: {n} joints, task window {self.window:g} s, p_angle "
                                f"{p_angle:g}, q {q:g}, max horizon {self.max_horizon:g} s")
 
@@ -276,6 +345,16 @@ class Planner(Node):
     def _set_discount(self, value: float) -> None:
         """Use the discount time constant ``value`` (s; 0 = none) from the next goal."""
         self.discount = value if value > 0 else None
+
+    def _set_replan_rate(self, rate: float) -> None:
+        """Re-plan ``rate`` times per second of ROS time (0 = off): poll at twice the rate."""
+        timer = (self.create_timer(0.5 / rate, self._replan, clock=steady_clock())
+                 if rate > 0 else None)
+        old, self._replan_timer = self._replan_timer, timer
+        if old is not None:
+            self.destroy_timer(old)
+        self.replan_rate = rate
+        self._replan_steps = max(1, int(round(1.0 / (rate * self.dt)))) if rate > 0 else 0
 
     # ---- goals: queued by the callbacks, answered by the goal timer ------------------------
     def _read_state(self) -> bool:
@@ -426,6 +505,8 @@ class Planner(Node):
         self._policy_pub.publish(msg)
         self._latched_plan = True
         t3 = time.perf_counter()
+        self._lineage = _Lineage(p.seq, start_ns, policy.steps,
+                                 np.frombuffer(msg.data, dtype=np.float64))
         self.last_solve_ms = (t1 - t0) * 1e3
         self.accepted += 1
         self.last_result = f"{goal.goal_id}: accepted"
@@ -442,6 +523,8 @@ class Planner(Node):
         try:  # answered already: a failure here must not answer the goal a second time
             x0 = np.concatenate([self._state.q, np.zeros(self.n), self._state.v])
             plan_msg = self._plan_message(solution, x0, goal.goal_id, start_ns)
+            if self._lineage is not None and self._lineage.plan_id == p.seq:
+                self._lineage.expected = self._expected[:, :self.n]
             self._wait_delivered(self._plan_pub, wait)
             self._plan_pub.publish(plan_msg)
         except Exception as exc:  # noqa: BLE001
@@ -466,19 +549,64 @@ class Planner(Node):
     @staticmethod
     def _policy_message(policy) -> Float64MultiArray:
         """The ``/aac/policy`` message of ``policy`` (README "Policy message")."""
-        from aac_ros.core.policy import Policy
-
         layout = "per_joint" if policy.per_joint else "full"
-        data = policy.to_array(layout)
+        return Planner._array_message(policy.to_array(layout))
+
+    @staticmethod
+    def _array_message(data: np.ndarray) -> Float64MultiArray:
+        """The ``/aac/policy`` message of a flat policy array (its header gives the layout)."""
+        from aac_ros.core.policy import HEADER_FIXED, Policy
+
+        n, steps, C = int(data[5]), int(data[6]), int(data[7])
         msg = Float64MultiArray()
-        msg.layout.data_offset = policy.header_size
+        msg.layout.data_offset = HEADER_FIXED + n
         msg.layout.dim = [MultiArrayDimension(label=lab, size=size, stride=stride)
-                          for lab, size, stride in Policy.layout_dims(
-                              policy.n, policy.steps, policy.coefficients(layout))]
+                          for lab, size, stride in Policy.layout_dims(n, steps, C)]
         buf = array.array("d")
-        buf.frombytes(data.tobytes())
+        buf.frombytes(memoryview(np.ascontiguousarray(data)).cast("B"))
         msg.data = buf
         return msg
+
+    # ---- re-planning (module docstring "Re-planning") ---------------------------------------
+    def _replan(self) -> None:
+        """Re-plan timer: if a re-plan is due, publish the plan's tail from the newest state."""
+        lin = self._lineage
+        if lin is None:
+            return
+        t0 = time.perf_counter()
+        if not self._read_state():
+            return
+        from aac_ros.core.policy import tail_array
+
+        P = self._replan_steps
+        m = int(round((self._state.stamp_ns - lin.start_ns) * 1e-9 / self.dt))
+        if m < max(lin.next_step, 1):
+            return                                   # not due (or the plan has not started)
+        if m + P >= lin.steps:
+            self._lineage = None                     # the plan ends within a period: done
+            return
+        q, v = self._state.q, self._state.v
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))) or not \
+                self._policy_pub.wait_for_all_acked(RclpyDuration(nanoseconds=0)):
+            self.replans_skipped += 1                # a bad state; or the previous policy is
+            lin.next_step = m + 1                    # still being delivered: do not drop it
+            return
+        self._policy_pub.publish(self._array_message(tail_array(lin.data, m)))
+        t1 = time.perf_counter()
+        lin.next_step = (m // P + 1) * P
+        self._replan_latency[self.replans % REPLAN_RING] = t1 - t0
+        self.replans += 1
+        if lin.expected is not None:
+            self.replan_deviation = float(np.abs(q - lin.expected[m]).max())
+            self.replan_deviation_max = max(self.replan_deviation_max, self.replan_deviation)
+
+    def replan_latency_ms(self) -> tuple[float, float]:
+        """Median and p99 (ms) of state read → re-plan published over the last re-plans."""
+        k = min(self.replans, REPLAN_RING)
+        if k == 0:
+            return float("nan"), float("nan")
+        lat = self._replan_latency[:k] * 1e3
+        return float(np.median(lat)), float(np.percentile(lat, 99))
 
     def _wait_delivered(self, publisher, timeout: float) -> None:
         """Wait (≤ ``timeout`` s) until every reader acknowledged the latched sample.
@@ -502,7 +630,7 @@ class Planner(Node):
     def _plan_message(self, solution, x0: np.ndarray, goal_id: str, start_ns: int
                       ) -> JointTrajectory:
         n = self.n
-        X = solution.expected_trajectory(x0)
+        X = self._expected = solution.expected_trajectory(x0)
         traj = JointTrajectory()
         set_stamp_ns(traj.header.stamp, start_ns)
         traj.header.frame_id = goal_id
@@ -550,6 +678,7 @@ class Planner(Node):
         from aac_ros.core.policy import Policy
 
         self.clock_restarts += 1
+        self._lineage = None
         text = (f"clock went back from {before_ns * 1e-9:.3f} s to {now_ns * 1e-9:.3f} s "
                 "(simulation restarted?)")
         if self._latched_plan:
@@ -584,7 +713,18 @@ class Planner(Node):
             "superseded": self.superseded, "pending": len(self._pending),
             "plan_id": self.plan_id, "last_solve_ms": self.last_solve_ms,
             "last_result": self.last_result, "undelivered": self.undelivered,
-            "clock_restarts": self.clock_restarts, "kernels_ready": self._kernels.ready})
+            "clock_restarts": self.clock_restarts, "kernels_ready": self._kernels.ready,
+            **self._replan_values()})
+
+    def _replan_values(self) -> dict[str, Any]:
+        """The re-planning values of the periodic status (only with ``replan_rate`` > 0)."""
+        if not self.replan_rate and not self.replans:
+            return {}
+        med, p99 = self.replan_latency_ms()
+        return {"replan_rate": self.replan_rate, "replans": self.replans,
+                "replans_skipped": self.replans_skipped, "replan_latency_median_ms": med,
+                "replan_latency_p99_ms": p99, "replan_deviation_rad": self.replan_deviation,
+                "replan_deviation_max_rad": self.replan_deviation_max}
 
 
 def _one_line(exc: BaseException) -> str:
