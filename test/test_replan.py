@@ -14,7 +14,7 @@ import pytest
 
 from aac_ros.core import riccati as R
 from aac_ros.core.model import ArmModel, TorqueMap
-from aac_ros.core.policy import Policy, PolicyTracker, tail_array
+from aac_ros.core.policy import Policy, PolicyTracker, tail_array, tail_of
 from aac_ros.core.safety import SafeController, SafetyLimits
 from aac_ros.core.simulate import Push, Simulator
 
@@ -106,6 +106,39 @@ def test_tail_array_is_the_tail_policy(layout):
             tail_array(data, bad)
         with pytest.raises(ValueError):
             pol.tail(bad)
+
+
+@pytest.mark.parametrize("layout", ["full", "per_joint"])
+def test_tail_of_recognises_exactly_the_tails_of_a_checked_policy(layout):
+    """The controller's fast path: a re-plan that is bitwise a tail is that policy's tail."""
+    problem, targets = _multi_point()
+    pol = Policy.from_solution(R.solve(problem), problem.y[:, :, 0], targets[-1], 7, 3 * 10**9)
+    data = pol.to_array(layout)
+    parsed = Policy.from_array(data)
+    for m in (0, 1, 640, pol.steps - 1):
+        got = tail_of(tail_array(data, m), data, parsed)
+        assert got is not None and got.start_ns == pol.start_ns + m * MS
+        ref = pol.tail(m)
+        for name in ("w1", "w2", "xi", "gate", "final_target"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(ref, name))
+    # a chain: the tail of a tail
+    d1 = tail_array(data, 100)
+    p1 = tail_of(d1, data, parsed)
+    assert tail_of(tail_array(d1, 50), d1, p1).start_ns == pol.start_ns + 150 * MS
+    base = tail_array(data, 10)
+    H = 8 + pol.n
+    for what, edit in [("one row changed", lambda d: d.__setitem__(H + 5, d[H + 5] + 1e-12)),
+                       ("NaN", lambda d: d.__setitem__(-1, np.nan)),
+                       ("another plan id", lambda d: d.__setitem__(1, 8.0)),
+                       ("start off by 1 ns", lambda d: d.__setitem__(3, d[3] + 1)),
+                       ("another final target", lambda d: d.__setitem__(8, d[8] + 1e-9)),
+                       ("a step too many", lambda d: d.__setitem__(6, d[6] + 1))]:
+        d = base.copy()
+        edit(d)
+        assert tail_of(d, data, parsed) is None, what
+    assert tail_of(base[:-1], data, parsed) is None
+    other = pol.to_array("full" if layout == "per_joint" else "per_joint")
+    assert tail_of(tail_array(other, 10), data, parsed) is None   # another layout: parse it
 
 
 # ---- (1) no disturbance: the re-plan from the predicted state gives the original commands ----

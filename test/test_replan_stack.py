@@ -30,6 +30,39 @@ def _num(st, key: str) -> float:
     return float(st.values[key])
 
 
+def test_replan_rate_parameter_is_checked_and_changes_at_run_time():
+    """In process: the declared range [0, 1/dt], and ``ros2 param set`` re-times the poll."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from aac_ros.paramdoc import _create
+    from aac_ros.nodes.planner import Planner
+
+    ctx = rclpy.Context()
+    rclpy.init(args=["--ros-args", "--log-level", "error"], context=ctx)
+    try:
+        node = _create(Planner, ctx)
+        try:
+            row, = [r for r in node.aac_declared if r["name"] == "replan_rate"]
+            assert row["default"] == 0.0 and row["runtime"] and row["description"]
+            assert node._replan_timer is None and node._replan_values() == {}
+            ok = node.set_parameters([Parameter("replan_rate", value=50.0)])[0]
+            assert ok.successful, ok.reason
+            assert node._replan_timer.timer_period_ns == 10_000_000   # polls at twice the rate
+            assert node._replan_steps == 20 and node._replan_values()["replan_rate"] == 50.0
+            for bad in (-1.0, 1001.0):
+                r = node.set_parameters([Parameter("replan_rate", value=bad)])[0]
+                assert not r.successful and "replan_rate" in r.reason and "Hz" in r.reason
+            assert node.replan_rate == 50.0
+            assert node.set_parameters([Parameter("replan_rate", value=0.0)])[0].successful
+            assert node._replan_timer is None
+        finally:
+            node.close()
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
 def test_lockstep_reach_with_replans_at_100_hz(tmp_path):
     s = Stack(tmp_path, params={"planner": {"replan_rate": 100.0}},
               probe_kw={"commands": False, "policies": True})
@@ -73,49 +106,16 @@ def test_lockstep_reach_with_replans_at_100_hz(tmp_path):
         # the controller enters the plan a few ms of sim time late: it lags the prediction)
         assert np.isfinite(_num(plan, "replan_deviation_max_rad")), plan.values
 
-        # what went out on /aac/policy: the plan, then its tails, anchored later and later
+        # what went out on /aac/policy: the plan, then its tails, anchored later and later (the
+        # probe's reader keeps the newest sample only: it may not see every one)
         with probe.lock:
             pols = [p for p in probe.policies if p.plan_id == plan_id]
-        assert len(pols) >= 1 + taken
-        assert pols[0].start_ns == start_ns and pols[0].steps == steps
-        for p in pols[1:]:
-            m = (p.start_ns - start_ns) // 1_000_000
-            assert (p.start_ns - start_ns) % 1_000_000 == 0 and 0 < m < steps
-            assert p.steps == steps - m
+        assert len(pols) >= 2, len(pols)
+        for p in pols:
+            m, rest = divmod(p.start_ns - start_ns, 1_000_000)
+            assert rest == 0 and 0 <= m < steps and p.steps == steps - m, (m, p.steps, steps)
             np.testing.assert_array_equal(p.final_target, pols[0].final_target)
-        assert all(b.start_ns > a.start_ns for a, b in zip(pols[1:], pols[2:]))
+        assert all(b.start_ns > a.start_ns for a, b in zip(pols, pols[1:]))
     finally:
         s.close()
 
-
-def test_replan_rate_parameter_is_checked_and_changes_at_run_time():
-    """In process: the declared range [0, 1/dt], and ``ros2 param set`` re-times the poll."""
-    import rclpy
-    from rclpy.parameter import Parameter
-
-    from aac_ros.paramdoc import _create
-    from aac_ros.nodes.planner import Planner
-
-    ctx = rclpy.Context()
-    rclpy.init(args=["--ros-args", "--log-level", "error"], context=ctx)
-    try:
-        node = _create(Planner, ctx)
-        try:
-            row, = [r for r in node.aac_declared if r["name"] == "replan_rate"]
-            assert row["default"] == 0.0 and row["runtime"] and row["description"]
-            assert node._replan_timer is None and node._replan_values() == {}
-            ok = node.set_parameters([Parameter("replan_rate", value=50.0)])[0]
-            assert ok.successful, ok.reason
-            assert node._replan_timer.timer_period_ns == 10_000_000   # polls at twice the rate
-            assert node._replan_steps == 20 and node._replan_values()["replan_rate"] == 50.0
-            for bad in (-1.0, 1001.0):
-                r = node.set_parameters([Parameter("replan_rate", value=bad)])[0]
-                assert not r.successful and "replan_rate" in r.reason and "Hz" in r.reason
-            assert node.replan_rate == 50.0
-            assert node.set_parameters([Parameter("replan_rate", value=0.0)])[0].successful
-            assert node._replan_timer is None
-        finally:
-            node.close()
-            node.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=ctx)

@@ -300,6 +300,38 @@ def tail_array(data: np.ndarray, step: int) -> np.ndarray:
     return out
 
 
+def tail_of(data: np.ndarray, previous_data: np.ndarray, previous: Policy) -> Optional[Policy]:
+    """``previous.tail(m)`` if the flat message ``data`` is exactly that re-plan, else None.
+
+    ``previous`` is the parsed (and checked) policy of the flat message ``previous_data``.
+    ``data`` is its tail when its header has the same version, plan id, dt, n, C and final
+    target, a start ``m·dt`` later (``0 ≤ m < T``, in whole steps), ``T − m`` steps, and its
+    rows are bitwise those of steps ``m … T−1`` of ``previous_data``. Then the tail (views of
+    ``previous``'s arrays) is returned without parsing: every structural check of a policy
+    (bounds of gains, feed-forward, gate, targets; horizon) holds for a subset of checked rows.
+    Anything else (NaN, another layout, other rows) returns None: parse it in full.
+    """
+    data = np.asarray(data, dtype=float)
+    prev = np.asarray(previous_data, dtype=float)
+    n, T = previous.n, previous.steps
+    H = HEADER_FIXED + n
+    if data.ndim != 1 or data.size < H or prev.size < H or T == 0:
+        return None
+    C = int(prev[7])
+    if not (np.array_equal(data[[0, 1, 4, 5, 7]], prev[[0, 1, 4, 5, 7]])
+            and np.array_equal(data[HEADER_FIXED:H], prev[HEADER_FIXED:H])
+            and _whole(data[2], -2**31, 2**31 - 1) and _whole(data[3], 0, 999_999_999)
+            and _whole(data[6], 1, T)):
+        return None
+    start_ns = int(data[2]) * 1_000_000_000 + int(data[3])
+    m = T - int(data[6])
+    if (start_ns != previous.start_ns + int(round(m * previous.dt * 1e9))
+            or data.size != H + (T - m) * n * C
+            or not np.array_equal(data[H:], prev[H + m * n * C:])):
+        return None
+    return previous.tail(m)
+
+
 class PolicyTracker:
     """Evaluates the active plan (or the holding regulator) for one joint state per tick.
 

@@ -241,6 +241,7 @@ class Controller(Node):
         self._parser = ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy_parser")
         self._parsed_lock = threading.Lock()
         self._parsed: list = []
+        self._last_parsed = None  # (flat array, policy) of the last good one (parser thread)
 
         self._cmd_pub = self.create_publisher(Float64MultiArray, cmd_topic, STATE_PUB_QOS)
         self.create_subscription(Float64MultiArray, policy_topic, self._on_policy, LATCHED_QOS)
@@ -276,13 +277,25 @@ class Controller(Node):
         future.add_done_callback(self._parsed_done)
 
     def _parse(self, data):
-        """Worker thread: parse and check the structure; returns the policy or the rejection."""
+        """Worker thread: parse and check the structure; returns the policy or the rejection.
+
+        A re-plan that is bitwise the tail of the last policy parsed here
+        (:func:`aac_ros.core.policy.tail_of`) is that policy's tail, already checked: no parse
+        (3 ms for the first re-plans of a 1.3 s 7-DOF plan, 0.1 ms this way).
+        """
+        from aac_ros.core.policy import tail_of
         from aac_ros.core.safety import PolicyRejected
 
         try:
-            return self.safe.parse_policy(np.frombuffer(data, dtype=np.float64)
-                                          if isinstance(data, (bytes, bytearray, memoryview))
-                                          else np.asarray(data, dtype=np.float64))
+            arr = (np.frombuffer(data, dtype=np.float64)
+                   if isinstance(data, (bytes, bytearray, memoryview))
+                   else np.asarray(data, dtype=np.float64))
+            last = self._last_parsed
+            policy = tail_of(arr, *last) if last is not None else None
+            if policy is None:
+                policy = self.safe.parse_policy(arr)
+            self._last_parsed = None if policy.is_cancel else (arr, policy)
+            return policy
         except PolicyRejected as exc:
             return exc
         except Exception as exc:  # noqa: BLE001 - anything else is a malformed message too
