@@ -26,6 +26,15 @@ Phases (progress on stderr, JSON on stdout and in ``--json FILE``):
    1 kHz topics in this phase: a probe doing so (2000 Python callbacks a second) took CPU
    from the loop it measured on this 2-CPU machine; the probe reads ``/diagnostics`` only.
 
+4. **re-planning** — sim_arm (realtime, 1 kHz) + controller + planner with ``replan_rate``
+   ``--replan-rate`` (100 Hz) for ``--replan-goals`` 7-DOF reaches (``--flight``; 0 = skip).
+   ``replan_latency_median_s`` / ``_p99_s`` = the planner's own state read → re-plan published
+   (its diagnostics, over every re-plan of the phase); ``replan_in_effect_within_10ms_fraction``
+   = the re-plans the controller swapped in at most 10 ms (ROS = wall time here) after the
+   state they were anchored at, over the re-plans the planner published (the controller's
+   ``replans_within_10ms`` / the planner's ``replans``); ``replan_realtime_on_time_fraction`` =
+   the sim's on-time fraction during the phase (what the re-plan traffic costs the loop).
+
 **The rclpy floor** — the lockstep and real-time runs are repeated with the same stack and
 scheduling but :mod:`aac_ros.bench.relay` in the controller's place: a minimal rclpy node
 that answers each ``/joint_states`` with a zero command carrying the state's stamp key, and
@@ -697,16 +706,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--no-compile-time", action="store_true",
                     help="do not wait for a cold planner's kernels to finish compiling "
                          "(planner_kernels_compile_cold_s; 30-100 s on a fresh install)")
+    ap.add_argument("--replan-goals", type=int, default=3,
+                    help="7-DOF reaches of the re-planning phase (0 = skip it)")
+    ap.add_argument("--replan-rate", type=float, default=100.0,
+                    help="the planner's replan_rate in the re-planning phase, Hz")
     ap.add_argument("--log-dir", default=None, help="node logs and the bag (default: a temp dir)")
     ap.add_argument("--startup-timeout", type=float, default=180.0,
                     help="s to wait for the nodes (the planner compiles numba kernels once)")
     args = ap.parse_args(list(argv) if argv is not None else None)
     if (args.lockstep_seconds <= 0 or args.realtime_seconds < 0 or args.goals < 1
-            or not 0 <= args.realtime_priority <= 99):
+            or not 0 <= args.realtime_priority <= 99 or args.replan_goals < 0
+            or not 0 < args.replan_rate <= 1000):
         from aac_ros.errors import UserError
 
         raise UserError("--lockstep-seconds must be > 0, --realtime-seconds >= 0, --goals >= 1, "
-                        "--realtime-priority 0-99")
+                        "--realtime-priority 0-99, --replan-goals >= 0, --replan-rate in "
+                        "(0, 1000] Hz")
     pin = _parse_affinity(args.cpu_affinity)
     domain = isolate_domain()
     log_dir = Path(args.log_dir or tempfile.mkdtemp(prefix="aac_ros_bench_loop_"))
@@ -729,6 +744,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "plan_latency": "probe: goal publish -> /aac/policy receipt",
         "planner_ready_{cold,warm}_s": "planner process start -> first /aac/policy (a goal "
                                        "sent every 0.25 s; cold = empty NUMBA_CACHE_DIR)",
+        "replan_latency": "planner /diagnostics: state read -> re-plan published "
+                          "(replan_latency_median_ms, replan_latency_p99_ms)",
+        "replan_in_effect_within_10ms_fraction": "controller replans_within_10ms / planner "
+                                                 "replans (real-time stack)",
         "relay_*": "the same runs with aac_ros.bench.relay (zero command per state, stamp key "
                    "copied, nothing else) in the controller's place; *_vs_relay = controller / "
                    "relay"}
@@ -854,6 +873,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             result[f"{key}_vs_relay"] = _ratio(result[key], rt[key])
         result["relay_realtime_tick_rate_hz"] = rt["realtime_tick_rate_hz"]
 
+    # ---- phase 4: re-planning ------------------------------------------------------------
+    if args.replan_goals > 0:
+        result.update(_replan_phase(args, log_dir, env, model, rng))
+
     # ---- controller compute per tick -----------------------------------------------------
     diag = result.get("controller_diagnostics_realtime") or result.get(
         "controller_diagnostics_lockstep") or {}
@@ -940,6 +963,75 @@ def _planner_ready_phase(args: Any, log_dir: Path, env: Mapping[str, str], model
             import shutil
 
             shutil.rmtree(penv["NUMBA_CACHE_DIR"], ignore_errors=True)
+    return out
+
+
+def _replan_phase(args: Any, log_dir: Path, env: Mapping[str, str], model: Any,
+                  rng: np.random.Generator) -> dict[str, Any]:
+    """sim_arm (realtime) + controller + planner with ``replan_rate``: ``--replan-goals``
+    reaches one after another; the re-planning keys (module docstring, phase 4)."""
+    from aac_ros.bench.common import progress
+
+    rate = float(args.replan_rate)
+    progress(f"bench loop: re-planning at {rate:g} Hz, {args.replan_goals} reaches of "
+             f"{args.flight:g} s (real time: sim_arm + controller + planner)")
+    probe = Probe("aac_bench_probe_replan", joint_states=False, commands=False, policies=False)
+    procs: list[NodeProcess] = []
+    try:
+        procs.append(NodeProcess("sim_arm", {"mode": "realtime"}, log_dir=log_dir, env=env,
+                                 label="sim_arm.replan"))
+        procs.append(NodeProcess("controller", {"use_sim_time": False}, log_dir=log_dir,
+                                 env=env, label="controller.replan"))
+        procs.append(NodeProcess("planner", {"use_sim_time": False, "replan_rate": rate},
+                                 log_dir=log_dir, env=env, label="planner.replan"))
+        if not probe.wait_planner_ready(args.startup_timeout):
+            raise RuntimeError("the re-planning phase's planner is not ready")
+        first = _wait_diag(probe, "sim_arm", 10.0, since=time.perf_counter())
+        accepted = 0
+        for i in range(args.replan_goals):
+            gid = f"replan-{i}"
+            t0 = probe.send_goal(model.joint_names, [_random_goal(model, rng, args.flight)],
+                                 [args.flight], goal_id=gid)
+            ack = probe.wait_status(lambda st: st.values.get("goal_id") == gid, 30.0, since=t0)
+            accepted += bool(ack and ack.values.get("result") == "accepted")
+            time.sleep(args.flight + 0.3 + 0.2)   # the move, its task window, a little hold
+        t_end = time.perf_counter()
+        plan = _wait_diag(probe, "aac_ros/planner", 10.0, since=t_end,
+                          pred=lambda st: st.name == "aac_ros/planner")
+        ctrl = _wait_diag(probe, "aac_ros/controller", 10.0, since=t_end,
+                          pred=lambda st: st.name == "aac_ros/controller")
+        last = _wait_diag(probe, "sim_arm", 10.0, since=t_end)
+    finally:
+        stop_all(reversed(procs))
+        probe.close()
+    if plan is None or ctrl is None:
+        raise RuntimeError("the re-planning phase got no planner or controller diagnostics")
+    num = (lambda st, k: _status_number(st, k))
+    published = num(plan, "replans") or 0.0
+    within = num(ctrl, "replans_within_10ms") or 0.0
+    med, p99 = num(plan, "replan_latency_median_ms"), num(plan, "replan_latency_p99_ms")
+    d_med, d_p99 = num(ctrl, "replan_delay_median_ms"), num(ctrl, "replan_delay_p99_ms")
+    ticks = (num(last, "ticks") or 0.0) - (num(first, "ticks") or 0.0)
+    on_time = (num(last, "answered_within_dt") or 0.0) - (num(first, "answered_within_dt") or 0.0)
+    out = {
+        "replan_settings": {"replan_rate_hz": rate, "goals": args.replan_goals,
+                            "accepted": accepted, "flight_s": args.flight, "mode": "realtime"},
+        "replan_latency_median_s": med * 1e-3 if med is not None else None,
+        "replan_latency_p99_s": p99 * 1e-3 if p99 is not None else None,
+        "replan_in_effect_within_10ms_fraction": within / published if published else None,
+        "replan_published": int(published),
+        "replan_skipped": int(num(plan, "replans_skipped") or 0),
+        "replan_taken": int(num(ctrl, "replans_taken") or 0),
+        "replan_ignored": int(num(ctrl, "replans_ignored") or 0),
+        "replan_delay_median_s": d_med * 1e-3 if d_med is not None else None,
+        "replan_delay_p99_s": d_p99 * 1e-3 if d_p99 is not None else None,
+        "replan_torque_jump_max_nm": num(ctrl, "replan_torque_jump_max_nm"),
+        "replan_controller_faults": int(num(ctrl, "faults") or 0),
+        "replan_realtime_on_time_fraction": on_time / ticks if ticks > 0 else None,
+    }
+    progress(f"bench loop: re-planning: {out['replan_published']} re-plans, latency median "
+             f"{(med or float('nan')):.3f} ms, p99 {(p99 or float('nan')):.3f} ms; "
+             f"in effect within 10 ms: {out['replan_in_effect_within_10ms_fraction']}")
     return out
 
 
