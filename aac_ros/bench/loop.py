@@ -1010,6 +1010,7 @@ def _replan_phase(args: Any, log_dir: Path, env: Mapping[str, str], model: Any,
     published = num(plan, "replans") or 0.0
     within = num(ctrl, "replans_within_10ms") or 0.0
     med, p99 = num(plan, "replan_latency_median_ms"), num(plan, "replan_latency_p99_ms")
+    pub_med, pub_p99 = num(plan, "replan_publish_median_ms"), num(plan, "replan_publish_p99_ms")
     d_med, d_p99 = num(ctrl, "replan_delay_median_ms"), num(ctrl, "replan_delay_p99_ms")
     ticks = (num(last, "ticks") or 0.0) - (num(first, "ticks") or 0.0)
     on_time = (num(last, "answered_within_dt") or 0.0) - (num(first, "answered_within_dt") or 0.0)
@@ -1019,6 +1020,8 @@ def _replan_phase(args: Any, log_dir: Path, env: Mapping[str, str], model: Any,
         "replan_latency_median_s": med * 1e-3 if med is not None else None,
         "replan_latency_p99_s": p99 * 1e-3 if p99 is not None else None,
         "replan_in_effect_within_10ms_fraction": within / published if published else None,
+        "replan_publish_median_s": pub_med * 1e-3 if pub_med is not None else None,
+        "replan_publish_p99_s": pub_p99 * 1e-3 if pub_p99 is not None else None,
         "replan_published": int(published),
         "replan_skipped": int(num(plan, "replans_skipped") or 0),
         "replan_taken": int(num(ctrl, "replans_taken") or 0),

@@ -92,7 +92,8 @@ at its start with θ̄ carried (:class:`~aac_ros.core.policy.PolicyTracker`): th
 change, bit for bit. A re-plan is published only when every reader acknowledged the previous
 policy (no delivery wait: otherwise it is skipped, ``replans_skipped``), and none in the last
 P steps of a plan. Diagnostics: ``replans``, ``replans_skipped``, ``replan_latency_median_ms``
-/ ``replan_latency_p99_ms`` (state read → policy published, last 4096 re-plans),
+/ ``replan_latency_p99_ms`` (state read → policy published, last 4096 re-plans; of which
+the ``publish`` call: ``replan_publish_*_ms``),
 ``replan_deviation_rad`` (max over the joints of the measured angle minus the plan's expected
 trajectory at the last re-plan, ``replan_deviation_max_rad`` the largest so far). ``/aac/plan``
 is not re-published.
@@ -295,7 +296,8 @@ class Planner(Node):
         self.replans_skipped = 0             # previous policy not acknowledged yet, bad state
         self.replan_deviation = float("nan")
         self.replan_deviation_max = 0.0
-        self._replan_latency = np.zeros(REPLAN_RING)
+        self._replan_latency = np.zeros(REPLAN_RING)   # state read -> published (s)
+        self._replan_publish = np.zeros(REPLAN_RING)   # of which the publish call (s)
         self._replan_timer = None
         self._replan_steps = 0
 
@@ -591,21 +593,25 @@ class Planner(Node):
             self.replans_skipped += 1                # a bad state; or the previous policy is
             lin.next_step = m + 1                    # still being delivered: do not drop it
             return
-        self._policy_pub.publish(self._array_message(tail_array(lin.data, m)))
+        msg = self._array_message(tail_array(lin.data, m))
+        t_pub = time.perf_counter()
+        self._policy_pub.publish(msg)
         t1 = time.perf_counter()
         lin.next_step = (m // P + 1) * P
         self._replan_latency[self.replans % REPLAN_RING] = t1 - t0
+        self._replan_publish[self.replans % REPLAN_RING] = t1 - t_pub
         self.replans += 1
         if lin.expected is not None:
             self.replan_deviation = float(np.abs(q - lin.expected[m]).max())
             self.replan_deviation_max = max(self.replan_deviation_max, self.replan_deviation)
 
-    def replan_latency_ms(self) -> tuple[float, float]:
-        """Median and p99 (ms) of state read → re-plan published over the last re-plans."""
+    def replan_latency_ms(self, publish: bool = False) -> tuple[float, float]:
+        """Median and p99 (ms) of state read → re-plan published over the last re-plans
+        (``publish``: of the ``publish`` call alone: serialisation and the DDS write)."""
         k = min(self.replans, REPLAN_RING)
         if k == 0:
             return float("nan"), float("nan")
-        lat = self._replan_latency[:k] * 1e3
+        lat = (self._replan_publish if publish else self._replan_latency)[:k] * 1e3
         return float(np.median(lat)), float(np.percentile(lat, 99))
 
     def _wait_delivered(self, publisher, timeout: float) -> None:
@@ -721,9 +727,11 @@ class Planner(Node):
         if not self.replan_rate and not self.replans:
             return {}
         med, p99 = self.replan_latency_ms()
+        pub_med, pub_p99 = self.replan_latency_ms(publish=True)
         return {"replan_rate": self.replan_rate, "replans": self.replans,
                 "replans_skipped": self.replans_skipped, "replan_latency_median_ms": med,
-                "replan_latency_p99_ms": p99, "replan_deviation_rad": self.replan_deviation,
+                "replan_latency_p99_ms": p99, "replan_publish_median_ms": pub_med,
+                "replan_publish_p99_ms": pub_p99, "replan_deviation_rad": self.replan_deviation,
                 "replan_deviation_max_rad": self.replan_deviation_max}
 
 
