@@ -188,7 +188,7 @@ def _robot_description(node: Node, wait_s: float | None = None) -> str | None:
 
     wait_s = DISCOVERY_WAIT_S if wait_s is None else wait_s
     name = node.resolve_topic_name(ROBOT_DESCRIPTION_TOPIC)
-    end = time.monotonic() + wait_s
+    end = getattr(node, "aac_created", time.monotonic()) + wait_s
     while node.count_publishers(name) == 0:
         if time.monotonic() > end:
             return None
@@ -243,9 +243,11 @@ class JointStateView:
 # Diagnostics
 # --------------------------------------------------------------------------------------------
 
-#: How long (s) a node looks for another stack's publisher at start-up
-#: (:func:`refuse_second_stack`; DDS discovery on one host takes ~0.3 s).
-DISCOVERY_WAIT_S = 1.0
+#: How long (s) after a node's creation it looks for another stack's publisher or for
+#: ``/robot_description`` (:func:`refuse_second_stack`, :func:`declare_model`): DDS discovery
+#: on one host takes ~0.3 s, more than 1 s on a loaded machine; the node's own start-up
+#: (model, kernels) runs meanwhile.
+DISCOVERY_WAIT_S = 2.5
 
 
 def refuse_second_stack(node: Node, topic: str, msg_type: type, what: str, *,
@@ -253,8 +255,9 @@ def refuse_second_stack(node: Node, topic: str, msg_type: type, what: str, *,
                         wait_s: float = DISCOVERY_WAIT_S) -> None:
     """Refuse to start beside a running stack in the same ROS domain.
 
-    Waits up to ``wait_s`` for a publisher of ``topic`` to be discovered. If there is one,
-    it is running when a message of it arrives within ``2 wait_s`` (or when ``alive()``
+    Waits until ``wait_s`` after the node's creation for a publisher of ``topic`` to be
+    discovered. If there is one, it is running when a message of it arrives within 2 s (or
+    when ``alive()``
     says so); a publisher that sends nothing is a process that died (its DDS lease lasts
     ~20 s) and does not count.
 
@@ -267,7 +270,7 @@ def refuse_second_stack(node: Node, topic: str, msg_type: type, what: str, *,
     from rclpy.wait_for_message import wait_for_message
 
     name = node.resolve_topic_name(topic)
-    end = time.monotonic() + wait_s
+    end = getattr(node, "aac_created", time.monotonic()) + wait_s
     while node.count_publishers(name) == 0:
         if time.monotonic() > end:
             return
@@ -276,7 +279,7 @@ def refuse_second_stack(node: Node, topic: str, msg_type: type, what: str, *,
         running = alive()
     else:
         running, _ = wait_for_message(msg_type, node, name, qos_profile=STATE_QOS,
-                                      time_to_wait=2 * wait_s)
+                                      time_to_wait=2.0)
     if not running:
         node.get_logger().info(f"{name} has a publisher that sends nothing (a stopped "
                                "process?): starting")
@@ -507,6 +510,7 @@ def record_declaration(node: Node, name: str, default: Any, description: str, ki
     (:mod:`aac_ros.paramdoc`)."""
     if not hasattr(node, "aac_declared"):
         node.aac_declared = []
+        node.aac_created = time.monotonic()  # discovery has been running since about now
     ros_types = {float: "double", int: "integer", bool: "bool", str: "string"}
     type_name = (f"{ros_types.get(item, 'string')}[]" if kind is list else
                  ros_types.get(kind, kind.__name__))
