@@ -42,6 +42,23 @@ def _marked(marker: str) -> list[int]:
     return pids
 
 
+def _marked_env(ros_env: dict[str, str]) -> tuple[str, dict[str, str]]:
+    """A unique marker and ``ros_env`` carrying it (children inherit it)."""
+    key, value = "AAC_SIGNAL_TEST", uuid.uuid4().hex
+    return f"{key}={value}", {**ros_env, key: value}
+
+
+def _assert_none_left(marker: str, timeout: float) -> None:
+    """Every process of the run has ended within ``timeout`` (the rest are killed)."""
+    end = time.monotonic() + timeout
+    while _marked(marker) and time.monotonic() < end:
+        time.sleep(0.2)
+    left = _marked(marker)
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"processes left behind: {left}"
+
+
 @pytest.mark.parametrize("command,phase,sig", [
     ("up", "startup", signal.SIGINT),
     ("up", "idle", signal.SIGTERM),
@@ -49,9 +66,7 @@ def _marked(marker: str) -> list[int]:
     ("demo", "moving", signal.SIGINT),
 ])
 def test_signal_in_every_phase_ends_cleanly(command, phase, sig, ros_env, python, tmp_path):
-    marker = f"AAC_SIGNAL_TEST={uuid.uuid4().hex}"
-    env = dict(ros_env)
-    env[marker.split("=")[0]] = marker.split("=")[1]
+    marker, env = _marked_env(ros_env)
     out = tmp_path / "run"
     cmd = [python, "-m", "aac_ros.cli", command, "--out", str(out)]
     if command == "demo":
@@ -87,21 +102,13 @@ def test_signal_in_every_phase_ends_cleanly(command, phase, sig, ros_env, python
             if f.is_file()} if (out / "logs").is_dir() else {}
     broken = {n: t for n, t in logs.items() if any(m in t for m in BROKEN_LOG_MARKS)}
     assert not broken, broken
-    end = time.monotonic() + 20.0
-    while _marked(marker) and time.monotonic() < end:
-        time.sleep(0.2)
-    left = _marked(marker)
-    for pid in left:
-        os.kill(pid, signal.SIGKILL)
-    assert not left, f"processes left behind: {left}"
+    _assert_none_left(marker, 20.0)
 
 
 def test_killed_up_leaves_no_node_behind(ros_env, python, tmp_path):
     """``kill -9`` of ``aac-ros up``: its children get SIGTERM (parent-death signal), end, and
     the recorder's bag is closed (readable metadata)."""
-    marker = f"AAC_SIGNAL_TEST={uuid.uuid4().hex}"
-    env = dict(ros_env)
-    env[marker.split("=")[0]] = marker.split("=")[1]
+    marker, env = _marked_env(ros_env)
     out = tmp_path / "run"
     p = subprocess.Popen([python, "-m", "aac_ros.cli", "up", "--out", str(out)], env=env,
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -119,11 +126,5 @@ def test_killed_up_leaves_no_node_behind(ros_env, python, tmp_path):
         if p.poll() is None:
             p.kill()
             p.wait()
-    end = time.monotonic() + 30.0
-    while _marked(marker) and time.monotonic() < end:
-        time.sleep(0.2)
-    left = _marked(marker)
-    for pid in left:
-        os.kill(pid, signal.SIGKILL)
-    assert not left, f"processes left behind: {left}"
+    _assert_none_left(marker, 30.0)
     assert (out / "bag" / "metadata.yaml").is_file()

@@ -186,13 +186,9 @@ def _robot_description(node: Node, wait_s: float | None = None) -> str | None:
     from std_msgs.msg import String
     from rclpy.wait_for_message import wait_for_message
 
-    wait_s = DISCOVERY_WAIT_S if wait_s is None else wait_s
     name = node.resolve_topic_name(ROBOT_DESCRIPTION_TOPIC)
-    end = getattr(node, "aac_created", time.monotonic()) + wait_s
-    while node.count_publishers(name) == 0:
-        if time.monotonic() > end:
-            return None
-        time.sleep(0.02)
+    if not _publisher_found(node, name, DISCOVERY_WAIT_S if wait_s is None else wait_s):
+        return None
     ok, msg = wait_for_message(String, node, name, qos_profile=DESCRIPTION_QOS,
                                time_to_wait=5.0)
     if not ok or not msg.data.strip():
@@ -250,6 +246,17 @@ class JointStateView:
 DISCOVERY_WAIT_S = 2.5
 
 
+def _publisher_found(node: Node, name: str, wait_s: float) -> bool:
+    """Whether ``name`` has a publisher, discovered until ``wait_s`` after the node's creation
+    (``aac_created``, set by its first :func:`declare`)."""
+    end = getattr(node, "aac_created", time.monotonic()) + wait_s
+    while node.count_publishers(name) == 0:
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.02)
+    return True
+
+
 def refuse_second_stack(node: Node, topic: str, msg_type: type, what: str, *,
                         alive: Callable[[], bool] | None = None,
                         wait_s: float = DISCOVERY_WAIT_S) -> None:
@@ -270,11 +277,8 @@ def refuse_second_stack(node: Node, topic: str, msg_type: type, what: str, *,
     from rclpy.wait_for_message import wait_for_message
 
     name = node.resolve_topic_name(topic)
-    end = getattr(node, "aac_created", time.monotonic()) + wait_s
-    while node.count_publishers(name) == 0:
-        if time.monotonic() > end:
-            return
-        time.sleep(0.02)
+    if not _publisher_found(node, name, wait_s):
+        return
     if alive is not None:
         running = alive()
     else:

@@ -352,13 +352,13 @@ class Recorder(Node):
         self._diag_timer = (self.create_timer(p["diagnostics_period"], self.publish_diagnostics,
                                               clock=self._steady)
                             if p["diagnostics_period"] > 0 else None)
+        # names as remapped for this node (e.g. a namespaced stack: /arm2/joint_states)
+        self._contract_qos = {self.resolve_topic_name(t): qos
+                              for t, (_, qos) in CONTRACT_TOPICS.items()}
+        self._lockstep_names = {self.resolve_topic_name(t) for t in LOCKSTEP_TOPICS}
+        self._progress_name = self.resolve_topic_name(RECORDER_PROGRESS_TOPIC)
         self.get_logger().info(f"recording to {self.writer.path}")
         try:
-            # names as remapped for this node (e.g. a namespaced stack: /arm2/joint_states)
-            self._contract_qos = {self.resolve_topic_name(t): qos
-                                  for t, (_, qos) in CONTRACT_TOPICS.items()}
-            self._lockstep_names = {self.resolve_topic_name(t) for t in LOCKSTEP_TOPICS}
-            self._progress_name = self.resolve_topic_name(RECORDER_PROGRESS_TOPIC)
             for contract_name, (type_name, offered) in CONTRACT_TOPICS.items():
                 topic = self.resolve_topic_name(contract_name)
                 if self.selected(topic):
@@ -405,7 +405,7 @@ class Recorder(Node):
         """Whether a topic is to be recorded (include/exclude patterns, hidden topics)."""
         if not self._include_hidden and any(part.startswith("_") for part in topic.split("/")):
             return False
-        if topic == getattr(self, "_progress_name", RECORDER_PROGRESS_TOPIC):  # own handshake
+        if topic == self._progress_name:  # its own handshake with sim_arm
             return False
         if self._include and not any(r.fullmatch(topic) for r in self._include):
             return False
@@ -484,7 +484,7 @@ class Recorder(Node):
             return None
         rec = _Topic(topic, full, msg_class, qos, header_first or full == CLOCK_TYPE,
                      header_first)
-        rec.paces = topic in getattr(self, "_lockstep_names", ())
+        rec.paces = topic in self._lockstep_names
         rec.sub = self._create_subscription(rec, 0)
         self._recording[topic] = rec
         self.get_logger().info(f"recording {topic} [{full}] ({_qos_text(qos)})")
