@@ -11,7 +11,6 @@
 """
 from __future__ import annotations
 
-import importlib.util
 import os
 import signal
 import subprocess
@@ -29,11 +28,6 @@ PY = sys.executable
 #: A node log with any of these failed (Stack.close): a Python traceback, an exception an
 #: executor caught in a callback, a FATAL log line.
 BROKEN_LOG_MARKS = ("Traceback", "Exception in '", "[FATAL]")
-
-
-def have_node(exe: str) -> bool:
-    """Whether ``aac_ros.nodes.<exe>`` exists (nodes are written in parallel)."""
-    return importlib.util.find_spec(f"aac_ros.nodes.{exe}") is not None
 
 
 def run_cli(*args: str, env: Mapping[str, str] | None = None, timeout: float = 60.0,

@@ -17,11 +17,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from aac_ros.core.goal import REASONS, GoalRejected, validate_goal
-from ros_harness import (Stack, goal_ack, have_node, is_rejection, model, policies_since,
+from ros_harness import (Stack, goal_ack, is_rejection, model, policies_since,
                          reason_of)
 
-pytestmark = pytest.mark.skipif(not (have_node("planner") and have_node("controller")),
-                                reason="planner/controller not written yet")
 
 M = model()
 NAMES = list(M.joint_names)

@@ -16,7 +16,7 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from aac_ros.bag import BagWriter, read_messages, repair
+from aac_ros.bag import BagWriter, read_messages
 from aac_ros.errors import UserError
 from test_bag import JS, QOS_RELIABLE, joint_state_cdr, make_bag, rosbags_read
 from test_recorder_replay import FLOOD, _start, _stop, _wait_line

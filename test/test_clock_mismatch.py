@@ -14,17 +14,13 @@ import numpy as np
 import pytest
 
 from aac_ros.core.goal import CLOCK_MISMATCH_S, GoalRejected, validate_clock
-from ros_harness import Stack, goal_ack, have_node, model, reason_of
+from ros_harness import Stack, goal_ack, model, reason_of
 
 M = model()
 NAMES = list(M.joint_names)
 TARGET = list(np.asarray(M.position_lower) + 0.5 * (np.asarray(M.position_upper)
                                                      - np.asarray(M.position_lower)))
 TIMEOUT = 180.0  # the planner's numba warm-up on a cold cache
-
-needs_nodes = pytest.mark.skipif(not all(have_node(n) for n in ("planner", "controller",
-                                                                  "sim_arm")),
-                                 reason="nodes not written yet")
 
 
 def time_source_warning(stack: Stack, node: str, reason: str, timeout: float = TIMEOUT):
@@ -47,7 +43,6 @@ def test_validate_clock_limits():
         validate_clock(float("nan"), 3.0, sim_time=True)
 
 
-@needs_nodes
 def test_lockstep_sim_with_wall_time_planner_rejects_clock_mismatch(tmp_path):
     stack = Stack(tmp_path, mode="lockstep", nodes=("sim_arm", "planner"),
                   params={"planner": {"use_sim_time": False}})
@@ -71,7 +66,6 @@ def test_lockstep_sim_with_wall_time_planner_rejects_clock_mismatch(tmp_path):
     assert "use_sim_time" in stack["planner"].stderr()  # the WARN log line
 
 
-@needs_nodes
 def test_lockstep_sim_with_sim_time_planner_accepts(tmp_path):
     stack = Stack(tmp_path, mode="lockstep", nodes=("sim_arm", "planner"))
     try:
@@ -85,7 +79,6 @@ def test_lockstep_sim_with_sim_time_planner_accepts(tmp_path):
         stack.close()
 
 
-@needs_nodes
 def test_sim_time_without_clock_warns_in_planner_and_controller(tmp_path):
     stack = Stack(tmp_path, mode="lockstep", nodes=("controller", "planner"))
     try:

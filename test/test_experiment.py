@@ -150,17 +150,6 @@ def test_front_interpolation_is_exact_for_a_power_law():
     assert dom == {"compared": 2, "dominated": 1, "fraction": 0.5}
 
 
-def test_through_ros_without_the_node_stack_says_so(python, ros_env, tmp_path):
-    from aac_ros.experiments import through_ros
-
-    if not through_ros.missing_modules():
-        pytest.skip("node stack present: --through-ros is exercised by its own test")
-    proc = _cli(python, ros_env, "--out", str(tmp_path / "o"), "--quick", "--through-ros",
-                timeout=60)
-    assert proc.returncode == 2 and "not available yet" in proc.stderr
-    assert "Traceback" not in proc.stderr
-
-
 def test_runner_aac_follows_its_plan_and_trials_are_reproducible():
     """In-process trial runner: noiseless AAC = the plan's mean trajectory; seeds reproduce."""
     from aac_ros.core import riccati
@@ -202,10 +191,6 @@ def _tiny_config(tmp_path: Path, midstep: bool) -> Path:
 def test_through_ros_equals_in_process(python, ros_env, tmp_path):
     """Lockstep through sim_arm/planner/controller processes = the in-process trials, bit for bit
     (same seeds, same torque convention: the config's torque_at_midstep is passed on)."""
-    from aac_ros.experiments import through_ros
-
-    if through_ros.missing_modules():
-        pytest.skip(f"node stack not installed: {through_ros.missing_modules()}")
     cfg = _tiny_config(tmp_path, midstep=True)
     rows = {}
     for tag, extra in (("core", []), ("ros", ["--through-ros"])):

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from aac_ros.topics import namespace_remaps, normalize_namespace
-from ros_harness import have_node, run_cli
+from ros_harness import run_cli
 from test_recorder_replay import _rosbags
 
 ELBOW = 3  # elbow_flexion in the human arm's joint order
@@ -60,7 +60,6 @@ class _Up:
         return self.p.returncode
 
 
-@pytest.mark.skipif(not have_node("recorder"), reason="node stack not installed")
 def test_two_stacks_one_domain_one_namespaced(ros_env, python, tmp_path):
     root = _Up(python, ros_env, tmp_path / "root")
     arm2 = None

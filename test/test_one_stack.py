@@ -7,18 +7,11 @@ behind by a killed process (its DDS lease outlives it) does not block a restart.
 """
 from __future__ import annotations
 
-import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 
-import pytest
-
-from ros_harness import NodeProcess, assert_one_line_error, have_node, stop_all
-
-pytestmark = pytest.mark.skipif(not (have_node("sim_arm") and have_node("planner")),
-                                reason="node stack not installed")
+from ros_harness import NodeProcess, assert_one_line_error, stop_all
 
 
 def _second(exe: str, tmp_path: Path, env: dict[str, str], label: str,

@@ -17,9 +17,8 @@ import numpy as np
 import pytest
 
 from aac_ros.core.policy import HEADER_FIXED
-from ros_harness import Stack, goal_ack, have_node, model
+from ros_harness import Stack, goal_ack, model
 
-pytestmark = pytest.mark.skipif(not have_node("planner"), reason="planner not written yet")
 
 M = model()
 NAMES = list(M.joint_names)

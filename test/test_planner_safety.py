@@ -18,12 +18,9 @@ import numpy as np
 import pytest
 
 from aac_ros.core.policy import Policy
-from ros_harness import (Stack, goal_ack, have_node, is_rejection, model, policies_since,
+from ros_harness import (Stack, goal_ack, is_rejection, model, policies_since,
                          reason_of)
 
-pytestmark = pytest.mark.skipif(not all(have_node(n) for n in ("planner", "controller",
-                                                                 "sim_arm")),
-                                reason="nodes not written yet")
 
 M = model()
 NAMES = list(M.joint_names)

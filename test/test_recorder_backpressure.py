@@ -20,14 +20,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 import yaml
 
 from aac_ros.bag.writer import LOST_KEY, LOST_TOTAL_KEY
-from ros_harness import Stack, have_node
+from ros_harness import Stack
 from test_recorder_replay import _rosbags
 
-pytestmark = pytest.mark.skipif(not have_node("recorder"), reason="recorder not installed")
 
 DT_NS = 1_000_000
 WINDOW = 200

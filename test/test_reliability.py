@@ -14,17 +14,12 @@ import numpy as np
 import pytest
 import yaml
 
-from ros_harness import (Stack, assert_one_line_error, current_position, goal_ack, have_node,
+from ros_harness import (Stack, assert_one_line_error, current_position, goal_ack,
                          is_rejection, model, policies_since, reason_of, run_cli,
                          wait_until_still)
 
 
 STACK_NODES = ("controller", "planner")
-missing_nodes = [n for n in STACK_NODES if not have_node(n)]
-needs_stack = pytest.mark.skipif(bool(missing_nodes),
-                                 reason=f"nodes not written yet: {', '.join(missing_nodes)}")
-needs_controller = pytest.mark.skipif(not have_node("controller"),
-                                      reason="controller not written yet")
 
 
 # =============================================================================================
@@ -75,14 +70,12 @@ def _assert_contiguous_ticks(stamps: np.ndarray, dt_ns: int = 1_000_000) -> None
 
 
 def _recording_stack(tmp_path: Path, **kw) -> Stack:
-    """sim (lockstep) + recorder, driven by the real controller when it exists, else by the
-    probe answering each state with a zero torque (the sim still steps exactly once per
-    answered state, which is all the recorder tests need)."""
-    use_controller = have_node("controller")
-    nodes = ["recorder", "sim_arm"] + (["controller"] if use_controller else [])
+    """sim (lockstep) + recorder, driven by the real controller (the sim steps exactly once per
+    answered state)."""
+    nodes = ["recorder", "sim_arm", "controller"]
     return Stack(tmp_path, nodes=nodes,
                  params={"recorder": {"chunk_size": 16384}},
-                 probe_kw={"answer": not use_controller, "commands": False, "policies": False},
+                 probe_kw={"answer": False, "commands": False, "policies": False},
                  **kw)
 
 
@@ -117,11 +110,9 @@ def test_urdf_missing_file(tmp_path, ros_env):
     ("sim_arm", "mode", 3),
     ("sim_arm", "realtime_priority", 150),
     ("controller", "realtime_priority", "high"),
-    pytest.param("controller", "state_timeout", "soon", marks=pytest.mark.skipif(
-        not have_node("controller"), reason="controller not written yet")),
+    pytest.param("controller", "state_timeout", "soon"),
     # rclpy's own use_sim_time (declared inside Node.__init__): a one-line error, no traceback
-    pytest.param("controller", "use_sim_time", "perhaps", marks=pytest.mark.skipif(
-        not have_node("controller"), reason="controller not written yet")),
+    pytest.param("controller", "use_sim_time", "perhaps"),
 ])
 def test_params_file_with_wrong_type(tmp_path, ros_env, exe, key, value):
     params = tmp_path / "bad.yaml"
@@ -172,7 +163,6 @@ def test_garbage_bag_info_and_replay(tmp_path, ros_env):
         assert_one_line_error(r.stderr, mcap_file.name)
 
 
-@pytest.mark.skipif(not have_node("send_goal"), reason="send_goal not written yet")
 def test_goal_yaml_with_a_typo(tmp_path, ros_env):
     goal = tmp_path / "goal.yaml"
     goal.write_text("goals:\n  - id: g1\n    pionts:\n      - {time: 1.0, positions: [0, 0, 0, 0.5, 0, 0, 0]}\n")
@@ -257,7 +247,6 @@ def _controller_state(st) -> str:
     return (st.values.get("state") or st.values.get("mode") or st.message).lower()
 
 
-@needs_stack
 def test_planner_killed_mid_move_controller_finishes_and_holds(tmp_path):
     stack = Stack(tmp_path, probe_kw={"commands": False})
     try:
@@ -282,7 +271,6 @@ def test_planner_killed_mid_move_controller_finishes_and_holds(tmp_path):
         stack.close()
 
 
-@needs_controller
 def test_sim_killed_controller_faults_then_resumes(tmp_path):
     stack = Stack(tmp_path, nodes=("sim_arm", "controller"), probe_kw={"policies": False})
     probe = stack.probe
@@ -314,7 +302,6 @@ def test_sim_killed_controller_faults_then_resumes(tmp_path):
         stack.close()
 
 
-@needs_controller
 def test_controller_killed_realtime_sim_applies_safe_action(tmp_path):
     stack = Stack(tmp_path, mode="realtime", nodes=("sim_arm", "controller"),
                   probe_kw={"policies": False, "commands": False})
@@ -352,8 +339,6 @@ def _valid_target(m, frac: float = 0.3, sign: float = 1.0) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def goal_stack(tmp_path_factory):
-    if missing_nodes:
-        pytest.skip(f"nodes not written yet: {', '.join(missing_nodes)}")
     # paced: the tests compare the probe's log of joint states with plans, so the probe (a
     # Python subscriber in this process) must keep up with the loop
     stack = Stack(tmp_path_factory.mktemp("goal_stack"),
@@ -410,7 +395,6 @@ BAD_GOALS = ["unknown_joint", "missing_joint", "duplicate_joint", "wrong_length"
              "horizon", "start_in_past"]
 
 
-@needs_stack
 @pytest.mark.parametrize("case", BAD_GOALS)
 def test_bad_goal_rejected_and_arm_holds(goal_stack, case):
     stack, probe = goal_stack, goal_stack.probe
@@ -458,7 +442,6 @@ def _wait_stamp(probe, stamp_ns: int, timeout: float = 60.0) -> None:
         f"the probe's joint states did not reach {stamp_ns} ns (at {probe.stamp_ns()})"
 
 
-@needs_stack
 def test_goal_while_running_preempts_from_current_state(goal_stack):
     stack, probe, m = goal_stack, goal_stack.probe, goal_stack.model
     # paced so that the probe (a Python subscriber in this busy process) keeps up and has
@@ -525,7 +508,6 @@ def _preempt_from_current_state(stack, probe, m) -> None:
 # effort limits
 # =============================================================================================
 
-@needs_stack
 def test_commands_never_exceed_effort_limits(goal_stack):
     stack, probe, m = goal_stack, goal_stack.probe, goal_stack.model
     with probe.lock:

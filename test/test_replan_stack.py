@@ -13,13 +13,9 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import pytest
 
-from ros_harness import Stack, goal_ack, have_node, is_rejection, model
+from ros_harness import Stack, goal_ack, is_rejection, model
 
-pytestmark = pytest.mark.skipif(not all(have_node(n) for n in ("planner", "controller",
-                                                                 "sim_arm")),
-                                reason="nodes not written yet")
 
 M = model()
 NAMES = list(M.joint_names)

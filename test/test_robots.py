@@ -9,15 +9,12 @@ from __future__ import annotations
 
 import subprocess
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from ros_harness import NodeProcess, assert_one_line_error, have_node, stop_all
+from ros_harness import NodeProcess, assert_one_line_error, stop_all
 from test_recorder_replay import _rosbags
-
-pytestmark = pytest.mark.skipif(not have_node("recorder"), reason="node stack not installed")
 
 
 def _robot_or_skip(name: str):

@@ -70,10 +70,6 @@ def test_robustness_quick_run(python, ros_env, tmp_path):
 def test_robustness_level_through_ros_agrees_with_in_process(python, ros_env, tmp_path):
     """One level (payload 1 kg) through sim_arm (its mismatch parameters), planner and
     controller processes in lockstep: the same errors and energies to 1 %."""
-    from aac_ros.experiments import through_ros
-
-    if through_ros.missing_modules():
-        pytest.skip(f"node stack not installed: {through_ros.missing_modules()}")
     cfg = _tiny_config(tmp_path, midstep=True)
     out = tmp_path / "rob"
     r = subprocess.run([python, "-m", "aac_ros.cli", "experiment", "robustness", "--out",

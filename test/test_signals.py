@@ -17,9 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from ros_harness import BROKEN_LOG_MARKS, have_node
+from ros_harness import BROKEN_LOG_MARKS
 
-pytestmark = pytest.mark.skipif(not have_node("recorder"), reason="node stack not installed")
 
 DEMO_GOALS = ("goals:\n"
               "  - id: first\n    start_delay: 0.3\n    settle: 0.1\n"

@@ -7,11 +7,9 @@ with the same options: the states are bit-identical, and differ from the nominal
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
-from ros_harness import Stack, have_node, assert_one_line_error, NodeProcess
+from ros_harness import Stack, assert_one_line_error, NodeProcess
 
-pytestmark = pytest.mark.skipif(not have_node("sim_arm"), reason="sim_arm not installed")
 
 STEPS = 300
 Q0 = [0.3, 0.4, 0.0, 1.3, 0.0, 0.0, 0.0]

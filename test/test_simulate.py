@@ -1,7 +1,6 @@
 """Simulator: energy conservation, analytic pendulum/ZOH/friction solutions, stops, noise."""
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 

@@ -3,12 +3,7 @@ from __future__ import annotations
 
 import json
 
-import pytest
-
-from ros_harness import have_node, run_cli
-
-pytestmark = pytest.mark.skipif(not (have_node("planner") and have_node("controller")),
-                                reason="planner/controller not written yet")
+from ros_harness import run_cli
 
 
 def _stdout_json(text: str) -> dict:

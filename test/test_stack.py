@@ -115,9 +115,14 @@ class TestLockstep:
         drift = np.abs(q - Q0).max()
         assert drift < 1e-4, f"arm drifted {drift:.2e} rad while holding with no plan"
         # the sim's counters are published and the loop advanced
-        assert client.wait_until(lambda: diags.latest("aac_ros/controller") is not None, 5.0)
-        values = {kv.key: kv.value for kv in diags.latest("aac_ros/controller").values}
-        assert values["state"] == "holding" and int(values["ticks"]) > 0
+        # a report from after the first tick (one from before it, still "idle", may come first)
+        def ticked() -> dict | None:
+            status = diags.latest("aac_ros/controller")
+            values = {} if status is None else {kv.key: kv.value for kv in status.values}
+            return values if int(values.get("ticks", 0)) > 0 else None
+        assert client.wait_until(lambda: ticked() is not None, 10.0), \
+            "no controller report after its first tick"
+        assert ticked()["state"] == "holding"
 
 
     def test_lockstep_reach_within_1_mrad(self, lockstep):

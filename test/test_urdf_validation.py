@@ -20,7 +20,7 @@ import pytest
 
 from aac_ros.core.model import ArmModel
 from aac_ros.errors import UserError
-from ros_harness import assert_one_line_error, have_node, run_cli
+from ros_harness import assert_one_line_error, run_cli
 
 INERTIA = '<inertia ixx="{i}" ixy="0" ixz="0" iyy="{i}" iyz="0" izz="{i}"/>'
 BOB = ('<inertial><origin xyz="0 0 -0.5"/><mass value="2.0"/>'
@@ -182,7 +182,7 @@ def test_default_arm_and_example_robots_load():
 
 
 # ---------------------------------------------------------------------------- node start-up
-NODES = [n for n in ("sim_arm", "controller", "planner") if have_node(n)]
+NODES = ["sim_arm", "controller", "planner"]
 #: One case of each family (massless moving part, singular M(q), bad mass, bad inertia, bad
 #: range, bad effort), two per node: every node loads its URDF through the same
 #: ``aac_ros.nodes.common.load_model``, the test above covers every case on the model.

@@ -28,7 +28,6 @@ longer than the in-process run (the full default has 360 evaluation trials).
 """
 from __future__ import annotations
 
-import importlib.util
 import math
 import os
 import random
@@ -39,10 +38,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from aac_ros.errors import UserError
 
-REQUIRED = ("aac_ros.nodes.sim_arm", "aac_ros.nodes.controller", "aac_ros.nodes.planner",
-            "aac_ros.nodes.send_goal", "aac_ros.stack")
 #: Wall-clock limits (s) for one trial's steps.
 START_TIMEOUT = 60.0
 RUN_TIMEOUT = 300.0
@@ -51,25 +47,8 @@ RUN_TIMEOUT = 300.0
 MAX_ATTEMPTS = 4
 
 
-def missing_modules() -> list[str]:
-    """The node-stack modules that ``--through-ros`` needs and that are not installed."""
-    out = []
-    for name in REQUIRED:
-        try:
-            found = importlib.util.find_spec(name) is not None
-        except ModuleNotFoundError:
-            found = False
-        if not found:
-            out.append(name)
-    return out
-
-
 def make_runner(model: Any, settings: Any) -> Any:
-    """A trial runner that drives the node stack (UserError if the stack is not installed)."""
-    missing = missing_modules()
-    if missing:
-        raise UserError("--through-ros is not available: missing node-stack modules "
-                        f"{', '.join(missing)}; run without --through-ros")
+    """A trial runner that drives the node stack."""
     return RosTrialRunner(model, settings)
 
 
