@@ -22,7 +22,8 @@
   Segments are solid ellipsoids of ice (rho = 917 kg/m^3) with de Leva (1996) male lengths
   L and masses m = f * 73 kg (f = 0.0271, 0.0162, 0.0061); the equatorial radius r follows from
   m = rho * (4/3) pi (L/2) r^2. Inertia about the centre (long axis z, semi-axes L/2, r, r):
-  Ixx = Iyy = m (r^2 + (L/2)^2) / 5, Izz = 2 m r^2 / 5.
+  Ixx = Iyy = m (r^2 + (L/2)^2) / 5, Izz = 2 m r^2 / 5. URDF has no ellipsoid: each segment's
+  <visual> is the cylinder of the same length L and radius r that encloses it.
     upper_arm: L = 0.2817 m, m = 1.9783 kg, r = 0.06047 m
     forearm  : L = 0.2689 m, m = 1.1826 kg, r = 0.04785 m
     hand     : L = 0.0862 m, m = 0.4453 kg, r = 0.05186 m
