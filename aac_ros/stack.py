@@ -2,14 +2,18 @@
 
 ``aac-ros up [--out DIR] [--mode lockstep|realtime]`` starts ``sim_arm``, ``controller``,
 ``planner`` and ``recorder`` (bag in ``DIR/bag``), each as ``python -m aac_ros.cli run EXE
---ros-args --params-file config/EXE.yaml ...``, and stops them all on Ctrl-C / SIGTERM (SIGINT to
-every child, wait, then SIGKILL whatever is left). In lockstep mode the controller, planner and
-recorder use sim time (``/clock`` from ``sim_arm``); in real-time mode nobody does.
+--ros-args --params-file config/EXE.yaml ...``, and stops them all on Ctrl-C / SIGTERM: sim_arm
+first, the recorder last (SIGINT, then SIGTERM, then SIGKILL whatever is left); a killed ``up``
+leaves no node behind (parent-death signal). The processes are an
+:class:`aac_ros.procs.NodeGroup` (the supervisor shared with the benchmarks and the tests). In
+lockstep mode the controller, planner and recorder use sim time (``/clock`` from ``sim_arm``);
+in real-time mode nobody does.
 
 ``aac-ros demo [--out DIR]`` = ``up`` (lockstep) + the goal sequence of
 ``config/demo_goals.yaml`` + a summary table per move (task-window error, torque energy),
 computed from the joint states read back from the bag after the stack has stopped; exit 0 when
-every goal was accepted and the bag was written. It uses a fresh random ``ROS_DOMAIN_ID`` unless one is set.
+every goal was accepted and the bag was written. It uses a fresh random ``ROS_DOMAIN_ID``
+unless one is set.
 """
 from __future__ import annotations
 
@@ -17,7 +21,6 @@ import argparse
 import os
 import random
 import signal
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -26,32 +29,14 @@ from typing import Sequence
 
 from aac_ros.errors import UserError
 from aac_ros.paths import config_path
+from aac_ros.procs import NodeGroup, node_command  # noqa: F401 - node_command: re-exported
 
 NODES = ("sim_arm", "controller", "planner", "recorder")
 
 
-def _pdeathsig() -> None:  # pragma: no cover - runs in the child
-    """Linux: the child gets SIGTERM if the stack process dies (no orphaned nodes)."""
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except Exception:  # noqa: BLE001 - not Linux: best effort
-        pass
-
-
-def node_command(exe: str, ros_args: Sequence[str] = (), python: str | None = None) -> list[str]:
-    """Command line of one node process with its config/<exe>.yaml params file."""
-    cmd = [python or sys.executable, "-m", "aac_ros.cli", "run", exe, "--ros-args"]
-    params = config_path(f"{exe}.yaml")
-    if params.is_file():
-        cmd += ["--params-file", str(params)]
-    return cmd + list(ros_args)
-
-
 @dataclass
 class Stack:
-    """The node processes of one run.
+    """The node processes of one run (an :class:`~aac_ros.procs.NodeGroup`).
 
     Parameters
     ----------
@@ -69,62 +54,41 @@ class Stack:
     log_to_files: bool = False
     extra: dict[str, list[str]] = field(default_factory=dict)
     env: dict[str, str] | None = None
-    procs: dict[str, subprocess.Popen] = field(default_factory=dict)
+    procs: NodeGroup = field(default_factory=NodeGroup)
 
-    def commands(self) -> dict[str, list[str]]:
-        """The command line of each node."""
+    def ros_args(self) -> dict[str, list[str]]:
+        """The ``--ros-args`` of each node (after its ``--params-file config/EXE.yaml``)."""
         sim_time = "true" if self.mode == "lockstep" else "false"
-        cmds = {
-            "sim_arm": node_command("sim_arm", ["-p", f"mode:={self.mode}"]),
-            "controller": node_command("controller", ["-p", f"use_sim_time:={sim_time}"]),
-            "planner": node_command("planner", ["-p", f"use_sim_time:={sim_time}"]),
+        args = {
+            "sim_arm": ["-p", f"mode:={self.mode}"],
+            "controller": ["-p", f"use_sim_time:={sim_time}"],
+            "planner": ["-p", f"use_sim_time:={sim_time}"],
         }
         if self.record:
-            cmds["recorder"] = node_command("recorder", [
-                "-p", f"bag_path:={self.out / 'bag'}", "-p", f"use_sim_time:={sim_time}"])
-        for name, args in self.extra.items():
-            cmds[name] = cmds[name] + list(args)
-        return cmds
+            args["recorder"] = ["-p", f"bag_path:={self.out / 'bag'}",
+                                "-p", f"use_sim_time:={sim_time}"]
+        for name, extra in self.extra.items():
+            args[name] = args[name] + list(extra)
+        return args
 
     def start(self) -> None:
         """Start every node (recorder first, so that it sees the first messages)."""
         self.out.mkdir(parents=True, exist_ok=True)
-        cmds = self.commands()
-        order = [n for n in ("recorder", "planner", "controller", "sim_arm") if n in cmds]
-        for name in order:
-            kw: dict = {}
-            if self.log_to_files:
-                (self.out / "logs").mkdir(exist_ok=True)
-                log = open(self.out / "logs" / f"{name}.log", "wb")
-                kw = {"stdout": log, "stderr": subprocess.STDOUT}
-            self.procs[name] = subprocess.Popen(cmds[name], env=self.env, start_new_session=True,
-                                                preexec_fn=_pdeathsig, **kw)
+        self.procs.start_all({
+            name: {"ros_args": args, "params_file": True, "env": self.env,
+                   "log_dir": self.out / "logs",
+                   "output": "combined" if self.log_to_files else "inherit"}
+            for name, args in self.ros_args().items()})
 
     def dead(self) -> dict[str, int]:
         """Nodes that have exited, with their exit codes."""
-        return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
+        return self.procs.dead()
 
-    def stop(self, timeout: float = 10.0) -> dict[str, int]:
+    def stop(self, timeout: float = 10.0) -> dict[str, int | None]:
         """Stop the children source first: sim_arm, then controller and planner, the recorder
-        last (so it receives and writes the tail of every topic). Each gets SIGINT and up to
-        ``timeout`` s, then SIGKILL; returns exit codes."""
-        order = [n for n in ("sim_arm", "controller", "planner", "recorder") if n in self.procs]
-        order += [n for n in self.procs if n not in order]
-        for name in order:
-            p = self.procs[name]
-            if name == "recorder" and p.poll() is None:
-                time.sleep(0.5)  # let in-flight messages of the stopped publishers arrive
-            if p.poll() is None:
-                try:
-                    p.send_signal(signal.SIGINT)
-                except ProcessLookupError:
-                    pass
-            try:
-                p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
-        return {n: p.returncode for n, p in self.procs.items()}
+        last (so it receives and writes the tail of every topic); returns exit codes
+        (:meth:`~aac_ros.procs.NodeGroup.stop`)."""
+        return self.procs.stop(timeout=timeout)
 
 
 def report_losses(prog: str, bag: Path) -> None:
