@@ -32,7 +32,7 @@ setup(
         # Everything a fresh (non-ROS) machine needs; on a ROS machine these come from rosdep.
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces", "pin==4.1.0"],
         "test": ["pytest", "hypothesis", "example-robot-data", "catkin_pkg",
-                 "colcon-common-extensions", "ros-jazzy-ament-package"],
+                 "colcon-common-extensions", "ros-jazzy-ament-package", "ruff>=0.6"],
     },
     zip_safe=True,
     maintainer="aac_ros maintainers",

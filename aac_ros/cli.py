@@ -18,12 +18,14 @@ NODES = ("planner", "controller", "sim_arm", "recorder", "replay", "send_goal", 
 
 # subcommand -> (module:function, one-line help). Nested groups use "group sub".
 COMMANDS: dict[str, tuple[str, str]] = {
-    "up": ("aac_ros.stack:up_main", "start sim, controller, planner and recorder; Ctrl-C stops all"),
+    "up": ("aac_ros.stack:up_main",
+           "start sim, controller, planner and recorder; Ctrl-C stops all"),
     "demo": ("aac_ros.stack:demo_main", "up + a goal sequence + a bag + a summary, then exit"),
     "compose": ("aac_ros.compose:main", "run several nodes in one process (composition)"),
     "plan": ("aac_ros.tools:plan_main", "solve one goal YAML offline and write policy.npz"),
     "bench plan": ("aac_ros.bench.plan:main", "benchmark the AAC sweep (JSON)"),
-    "bench loop": ("aac_ros.bench.loop:main", "benchmark the node loop: lockstep, real time (JSON)"),
+    "bench loop": ("aac_ros.bench.loop:main",
+                   "benchmark the node loop: lockstep, real time (JSON)"),
     "bench soak": ("aac_ros.bench.soak:main", "long lockstep run: RSS, message loss (JSON)"),
     "experiment flash-hogan": ("aac_ros.experiments.flash_hogan:main",
                                "the paper's study: Table I, figures, Pareto fronts"),
@@ -31,8 +33,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
                               "each controller under model mismatch and a push (JSON, figures)"),
     "params": ("aac_ros.paramdoc:main", "every node's parameters from their declarations"),
     "bag info": ("aac_ros.bag.cli:info_main", "summarise a bag directory"),
-    "bag repair": ("aac_ros.bag.cli:repair_main", "recover a killed recording: rewrite the .mcap index and metadata.yaml"),
-    "bag plot": ("aac_ros.bag.plot:main", "PNG plots of a recorded run (joints vs plan, torques, hand path, per goal)"),
+    "bag repair": ("aac_ros.bag.cli:repair_main",
+                   "recover a killed recording: rewrite the .mcap index and metadata.yaml"),
+    "bag plot": ("aac_ros.bag.plot:main",
+                 "PNG plots of a recorded run (joints vs plan, torques, hand path, per goal)"),
 }
 
 

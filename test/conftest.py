@@ -20,7 +20,8 @@ ensure_ament_prefix()
 
 @pytest.fixture
 def ros_env() -> dict[str, str]:
-    """Environment for subprocesses: this run's ROS domain, localhost discovery, the venv's ament index."""
+    """Environment for subprocesses: this run's ROS domain, localhost discovery, the venv's
+    ament index."""
     env = dict(os.environ)
     env["PYTHONUNBUFFERED"] = "1"
     return env

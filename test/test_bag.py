@@ -347,7 +347,8 @@ def test_losses_in_metadata_printed_by_info_and_stack(
         w.write("/joint_states", joint_state_cdr(0), 1)
     assert "Known lost:        3 (/joint_states: 3)" in format_info(open_bag(tmp_path / "b"))
     report_losses("aac-ros up", tmp_path / "b")
-    assert "aac-ros up: recorder: messages known lost: 3 (/joint_states: 3)" in capsys.readouterr().err
+    assert ("aac-ros up: recorder: messages known lost: 3 (/joint_states: 3)"
+            in capsys.readouterr().err)
     make_bag(tmp_path / "plain", n=3)  # not from the recorder: nothing said
     assert "Known lost" not in format_info(open_bag(tmp_path / "plain"))
     report_losses("aac-ros up", tmp_path / "plain")

@@ -56,7 +56,8 @@ def test_minimum_jerk_matches_formula_and_boundary_conditions():
         np.testing.assert_allclose(qdd[end], 0.0, atol=1e-9)
     # derivatives agree with finite differences of the positions (independent check)
     dt = t[1] - t[0]
-    np.testing.assert_allclose(np.gradient(q, dt, axis=0)[1:-1], qd[1:-1], atol=1e-4)  # O(dt²) FD error
+    np.testing.assert_allclose(np.gradient(q, dt, axis=0)[1:-1], qd[1:-1],
+                               atol=1e-4)  # O(dt²) FD error
     np.testing.assert_allclose(np.gradient(qd, dt, axis=0)[1:-1], qdd[1:-1], atol=1e-3)
     # symmetric bell: peak speed 1.875 D/T at mid-time
     s, sd, _ = minimum_jerk_scalar(T, t)

@@ -3,8 +3,8 @@
 Real processes over real DDS, started as ``aac-ros bench loop`` starts them
 (:class:`~aac_ros.bench.loop.NodeProcess` with ``module=``): sim_arm in lockstep only steps when
 the command for its current state arrives (matched by the stamp key in ``layout.data_offset``),
-so sim ticks advancing (stale commands only for re-published states) and zero commands of one value per joint show
-the relay answers every state with the right key and nothing else.
+so sim ticks advancing (stale commands only for re-published states) and zero commands of one
+value per joint show the relay answers every state with the right key and nothing else.
 """
 from __future__ import annotations
 

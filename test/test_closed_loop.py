@@ -35,7 +35,8 @@ def arm():
 def _reach(arm, flight=0.6):
     """A 7-joint reach planned from rest: (q0, target, problem, solution, X, policy, tracker)."""
     n = arm.n
-    q0 = np.clip(np.array([0.3, 0.4, 0.1, 0.9, 0.2, 0.1, 0.0]), arm.position_lower, arm.position_upper)
+    q0 = np.clip(np.array([0.3, 0.4, 0.1, 0.9, 0.2, 0.1, 0.0]),
+                 arm.position_lower, arm.position_upper)
     target = np.clip(q0 + np.array([0.4, 0.2, -0.2, 0.5, -0.3, 0.1, 0.1]),
                      arm.position_lower, arm.position_upper)
     problem = R.reach_problem(target[None], [flight], dt=H, window=0.3)
@@ -84,7 +85,8 @@ def test_midstep_evaluation_is_what_makes_the_plan_trackable(arm):
     at_mid = _run(arm, midstep=True)
     assert at_state["drift"].max() > 20 * at_mid["drift"].max()
     assert at_state["one_step"].max() > 10 * at_mid["one_step"].max()
-    assert np.abs(at_state["q"] - at_state["target"]).max() < 1e-3    # feedback in the window still gets there
+    # feedback in the window still gets there
+    assert np.abs(at_state["q"] - at_state["target"]).max() < 1e-3
 
 
 def test_without_gravity_and_coriolis_compensation_the_plan_is_not_followed(arm):

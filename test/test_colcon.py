@@ -42,7 +42,8 @@ def test_colcon_build_installs_executables_and_ament_index(tmp_path):
     ws = tmp_path / "ws"
     env = dict(os.environ)
     env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
-    r = subprocess.run([str(colcon), "build", "--base-paths", "src", "--event-handlers", "console_direct-"],
+    r = subprocess.run([str(colcon), "build", "--base-paths", "src",
+                        "--event-handlers", "console_direct-"],
                        cwd=ws, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     prefix = ws / "install" / "aac_ros"

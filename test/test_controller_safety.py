@@ -406,7 +406,7 @@ def test_effort_scale_at_run_time_is_checked_and_takes_effect(stack):
     wait_until_still(probe, timeout=180)
 
 
-# ---- the clock restarts ---------------------------------------------------------------------------
+# ---- the clock restarts --------------------------------------------------------------------------
 
 def test_sim_restart_drops_the_plan_and_no_old_plan_runs_again(stack):
     """The sim restarts mid-move (its clock starts at 0 again): the controller drops the plan

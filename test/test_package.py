@@ -33,7 +33,9 @@ def test_setup_declares_every_node_executable_and_index_marker():
 
 
 def test_cli_help_lists_commands_and_unknown_command_fails():
-    ok = subprocess.run([sys.executable, "-m", "aac_ros.cli", "--help"], capture_output=True, text=True)
+    ok = subprocess.run([sys.executable, "-m", "aac_ros.cli", "--help"],
+                        capture_output=True, text=True)
     assert ok.returncode == 0 and "bench plan" in ok.stdout and "run EXE" in ok.stdout
-    bad = subprocess.run([sys.executable, "-m", "aac_ros.cli", "frobnicate"], capture_output=True, text=True)
+    bad = subprocess.run([sys.executable, "-m", "aac_ros.cli", "frobnicate"],
+                         capture_output=True, text=True)
     assert bad.returncode == 2 and "unknown command" in bad.stderr and "Traceback" not in bad.stderr

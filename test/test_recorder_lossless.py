@@ -306,9 +306,10 @@ def _publish(proc: subprocess.Popen, n: int, start: int) -> None:
 def _mixed_qos(tmp_path: Path, python: str, env: dict[str, str], graph: Graph, topic: str,
               first: str, second: str, policy: str, expected: str) -> tuple[str, list[float]]:
     """Record ``topic`` from a publisher of QoS ``first`` (``reliability durability``; one
-    message 0 before the recorder starts if latched), then one of QoS ``second`` (50 messages from 1000)
-    once the recorder's subscription ``policy`` (reliability/durability) is ``expected``,
-    then 20 more from the first (1..20). Returns the recorder's log and the recorded values."""
+    message 0 before the recorder starts if latched), then one of QoS ``second`` (50 messages
+    from 1000) once the recorder's subscription ``policy`` (reliability/durability) is
+    ``expected``, then 20 more from the first (1..20). Returns the recorder's log and the
+    recorded values."""
     bag = tmp_path / "bag"
     one = _publisher(tmp_path, python, env, topic, *first.split())
     rec = two = None

@@ -340,7 +340,8 @@ def test_recorder_sim_time_log_times(tmp_path: Path, ros_env: dict[str, str],
     bag = tmp_path / "sim"
     n = 100
     summary, rec = _record(tmp_path, ros_env, python, bag, n, 0.004, signal.SIGINT,
-                           "use_sim_time:=true", "topics:=['/(joint|late)_.*', '/clock', '/effort_.*']",
+                           "use_sim_time:=true",
+                           "topics:=['/(joint|late)_.*', '/clock', '/effort_.*']",
                            sim_clock=True, wait_counts=True)
     assert rec.returncode == 0, rec.stderr
     with Reader(bag) as reader:  # topic selection by regular expression

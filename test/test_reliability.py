@@ -165,7 +165,8 @@ def test_garbage_bag_info_and_replay(tmp_path, ros_env):
 
 def test_goal_yaml_with_a_typo(tmp_path, ros_env):
     goal = tmp_path / "goal.yaml"
-    goal.write_text("goals:\n  - id: g1\n    pionts:\n      - {time: 1.0, positions: [0, 0, 0, 0.5, 0, 0, 0]}\n")
+    goal.write_text("goals:\n  - id: g1\n    pionts:\n"
+                    "      - {time: 1.0, positions: [0, 0, 0, 0.5, 0, 0, 0]}\n")
     r = run_cli("run", "send_goal", str(goal), env=ros_env, timeout=60)
     assert r.returncode != 0
     assert_one_line_error(r.stderr, str(goal), "pionts")
@@ -410,8 +411,8 @@ def test_bad_goal_rejected_and_arm_holds(goal_stack, case):
     assert reason_of(ack) == reason, ack
     assert ack.message.strip(), ack
     # the reason is in the planner's log too
-    assert probe.wait_for(lambda: gid in stack["planner"].stderr() + stack["planner"].stdout(), 5), \
-        stack["planner"].stderr()[-2000:]
+    assert probe.wait_for(lambda: gid in stack["planner"].stderr() + stack["planner"].stdout(),
+                          5), stack["planner"].stderr()[-2000:]
     stack.wait_sim(0.3)
     assert not policies_since(probe, since), "a rejected goal produced a policy"
     assert stack.alive("planner") and stack.alive("controller") and stack.alive("sim_arm")

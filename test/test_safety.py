@@ -357,7 +357,7 @@ def test_invariant_holds_for_random_states_stamps_and_policies(arm, reach, data)
             assert within_limits(tau, ctl.limits), (tau, ctl.limits.effort)
 
 
-# ---- found by an adversarial review ---------------------------------------------------------------
+# ---- found by an adversarial review --------------------------------------------------------------
 
 def test_repeated_state_after_a_lower_effort_limit_is_clipped_to_it(arm):
     ctl, _ = make(arm)

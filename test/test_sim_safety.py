@@ -1,4 +1,5 @@
-"""sim_arm never integrates a bad command: NaN/inf refused, huge torques clipped, divergence reported.
+"""sim_arm never integrates a bad command: NaN/inf refused, huge torques clipped, divergence
+reported.
 
 ``sim_arm`` runs alone in its own process (lockstep and real time) over real DDS; the test
 process is the controller: an rclpy node (on the harness probe's context) answers every joint
@@ -137,7 +138,8 @@ def test_lockstep_refuses_nonfinite_and_clips_huge_commands(tmp_path):
         st = _sim_status(stack, lambda s: int(s.values["clipped_commands"]) > 0
                          and s.values["reason"] == "")
         assert st.level == 1 and "clipped to the effort limits" in st.message
-        assert int(st.values["nonfinite_commands"]) >= 3 and "non-finite commands refused" in st.message
+        assert (int(st.values["nonfinite_commands"]) >= 3
+                and "non-finite commands refused" in st.message)
         assert stack.alive("sim_arm")
     finally:
         stack.close()

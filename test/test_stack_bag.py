@@ -47,16 +47,18 @@ def recorded_reach(tmp_path_factory):
         client = GoalClient(node)
         assert client.wait_until(lambda: bool(stack.dead()) or (
             client.planner_ready() and client.state_ns >= 0
-            and node.get_clock().now().nanoseconds > 0), 120.0), f"stack did not come up; logs in {out}"
+            and node.get_clock().now().nanoseconds > 0), 120.0), \
+            f"stack did not come up; logs in {out}"
 
         def subscribed(topic: str, who: str) -> bool:
             return any(i.node_name == who for i in node.get_subscriptions_info_by_topic(topic))
 
         # the recorder subscribes when its graph poll sees a topic; the planner needs a state
         # (its on-demand reader is the helper node "_planner_latest_joint_states", LatestMessage)
-        assert client.wait_until(lambda: subscribed("/joint_states", "recorder")
-                                 and subscribed("/effort_controller/commands", "recorder")
-                                 and subscribed("/joint_states", "_planner_latest_joint_states"), 60.0)
+        assert client.wait_until(
+            lambda: subscribed("/joint_states", "recorder")
+            and subscribed("/effort_controller/commands", "recorder")
+            and subscribed("/joint_states", "_planner_latest_joint_states"), 60.0)
         client.spin_for(0.5)
         target = np.array([0.6, 0.4, 0.0, 1.0, 0.0, 0.2, 0.0])
         start_ns = node.get_clock().now().nanoseconds + 2_000_000_000  # (send waits to match)
@@ -89,7 +91,8 @@ def test_bag_holds_every_topic_and_one_state_and_command_per_step(recorded_reach
     bag, target, start_ns = recorded_reach
     topics, msgs, _ = _read(bag)
     assert TOPICS <= topics, f"missing topics: {TOPICS - topics}"
-    stamps = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in msgs["/joint_states"]])
+    stamps = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+                       for m in msgs["/joint_states"]])
     ticks = np.unique(stamps)
     # every sim step from the first recorded state on is there: no gap, nothing lost mid-run
     assert np.all(np.diff(ticks) == DT_NS), "gap in the recorded joint states"
@@ -129,7 +132,8 @@ def test_replaying_the_bag_reproduces_joint_states_byte_for_byte(recorded_reach,
     got: list[bytes] = []
     qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.VOLATILE)
-    node.create_subscription(JointState, "/joint_states", lambda b: got.append(bytes(b)), qos, raw=True)
+    node.create_subscription(JointState, "/joint_states", lambda b: got.append(bytes(b)), qos,
+                             raw=True)
     stop = threading.Event()
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(node)

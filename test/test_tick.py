@@ -75,7 +75,8 @@ def test_state_check_classifies_like_numpy():
         q = rng.uniform(-1.5, 2.5, n)
         v = rng.uniform(-6, 6, n)
         if rng.random() < 0.2:
-            (q if rng.random() < 0.5 else v)[rng.integers(n)] = rng.choice([np.nan, np.inf, -np.inf])
+            bad = rng.choice([np.nan, np.inf, -np.inf])
+            (q if rng.random() < 0.5 else v)[rng.integers(n)] = bad
         if not (np.isfinite(q).all() and np.isfinite(v).all()):
             ref = tick.STATE_NOT_FINITE
         elif ((q < lo) | (q > hi)).any():

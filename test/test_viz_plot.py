@@ -159,7 +159,8 @@ def test_boxes_spheres_meshes_and_colours_of_a_urdf(tmp_path):
     ob = data.oMf[ref_model.getFrameId("b")]
     axis = _rot(shapes[0].orientation)[:, 2]
     half = shapes[0].scale[2] / 2
-    ends = sorted([tuple(shapes[0].position - half * axis), tuple(shapes[0].position + half * axis)])
+    ends = sorted([tuple(shapes[0].position - half * axis),
+                   tuple(shapes[0].position + half * axis)])
     np.testing.assert_allclose(sorted([tuple(oa.translation), tuple(ob.translation)]), ends,
                                atol=1e-12)
     # the box: frame of b times its visual origin (rpy 0.1 0.2 0.3, URDF fixed-axis order)
@@ -509,7 +510,8 @@ def _independent(bag: Path, model: ArmModel, point, point_id: str) -> dict[str, 
                 states.setdefault(s, (np.asarray(m.position)[idx], np.asarray(m.effort)[idx]))
             elif conn.topic == "/aac/plan":
                 idx = [list(m.joint_names).index(j) for j in names]
-                plans.append((m.header.frame_id, m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
+                plans.append((m.header.frame_id,
+                              m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
                               m.points[-1].time_from_start.sec * 10**9
                               + m.points[-1].time_from_start.nanosec,
                               np.asarray(m.points[-1].positions)[idx], log_t))

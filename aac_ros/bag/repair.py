@@ -10,9 +10,9 @@ truncated one, and the report says what was wrong. Then it
 * rewrites a valid MCAP file with the recovered schemas, channels and messages (into a
   temporary file next to it, then an atomic ``os.replace``), unless the file was already
   intact or ``rewrite=False``;
-* rewrites ``metadata.yaml`` (when it differs) with the true per-topic counts and time range. Topics listed in
-  the old ``metadata.yaml`` but with no recovered channel are kept with count 0; its
-  ``custom_data`` is kept.
+* rewrites ``metadata.yaml`` (when it differs) with the true per-topic counts and time
+  range. Topics listed in the old ``metadata.yaml`` but with no recovered channel are kept
+  with count 0; its ``custom_data`` is kept.
 
 This module does not import rclpy.
 """

@@ -29,7 +29,8 @@ from threadpoolctl import threadpool_info, threadpool_limits
 from aac_ros.bench.common import machine, progress, time_runs, versions, write_json
 from aac_ros.core import riccati as R
 
-TARGETS_S = {"7dof_separable": 0.2e-3, "7dof_coupled": 2e-3, "30dof_coupled": 40e-3, "retarget": 0.2e-3}
+TARGETS_S = {"7dof_separable": 0.2e-3, "7dof_coupled": 2e-3, "30dof_coupled": 40e-3,
+             "retarget": 0.2e-3}
 
 
 def dense_sweep(pr: R.AACProblem) -> tuple[np.ndarray, np.ndarray]:
@@ -65,7 +66,8 @@ def dense_sweep(pr: R.AACProblem) -> tuple[np.ndarray, np.ndarray]:
     return w1, w2
 
 
-def _coupled_case(n: int, rng: np.random.Generator, dt: float, flight: float, window: float) -> R.AACProblem:
+def _coupled_case(n: int, rng: np.random.Generator, dt: float, flight: float,
+                  window: float) -> R.AACProblem:
     pr = R.reach_problem(rng.uniform(-1, 1, (1, n)), [flight], dt=dt, window=window).to_coupled()
     X = rng.standard_normal((3 * n, 3 * n))
     S = X @ X.T / (3 * n) + np.eye(3 * n)
@@ -78,7 +80,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="aac-ros bench plan", description=__doc__.splitlines()[0])
     ap.add_argument("--json", metavar="FILE", help="also write the JSON here")
     ap.add_argument("--runs", type=int, default=21, help="timed solves per case (>= 5)")
-    ap.add_argument("--baseline-runs", type=int, default=5, help="timed baseline solves per case (>= 5)")
+    ap.add_argument("--baseline-runs", type=int, default=5,
+                    help="timed baseline solves per case (>= 5)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     if args.runs < 5 or args.baseline_runs < 5:
@@ -102,10 +105,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         ]
         for i, (name, dof, coupled, func, dense_problem) in enumerate(specs, 1):
             if func is None:
-                func = (lambda pr=dense_problem: R.solve(pr))
+                def func(pr=dense_problem):
+                    return R.solve(pr)
             progress(f"bench plan: [{i}/{len(specs)}] {name}: {args.runs} solves")
             times = time_runs(func, args.runs)
-            progress(f"bench plan: [{i}/{len(specs)}] {name}: {args.baseline_runs} dense baseline solves")
+            progress(f"bench plan: [{i}/{len(specs)}] {name}: "
+                     f"{args.baseline_runs} dense baseline solves")
             base = time_runs(lambda pr=dense_problem: dense_sweep(pr), args.baseline_runs)
             fast, (bw1, bw2) = func(), dense_sweep(dense_problem)
             diff = max(float(np.abs(fast.w2 - bw2).max() / np.abs(bw2).max()),

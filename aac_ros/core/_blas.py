@@ -1,4 +1,5 @@
-"""Low-level helpers for the numba sweep kernels: a BLAS ``dgemm`` with ``beta``, and streaming stores.
+"""Low-level helpers for the numba sweep kernels: a BLAS ``dgemm`` with ``beta``, and
+streaming stores.
 
 numba's ``np.dot`` calls BLAS ``dgemm`` but always with ``beta = 0`` (it overwrites its output)
 and only on whole contiguous arrays. The coupled Riccati kernel wants ``C += A'B`` straight into
@@ -48,8 +49,10 @@ def stream_f64(typingctx, addr, value):
     """Store the float64 ``value`` at integer address ``addr`` with a non-temporal hint."""
     def codegen(context, builder, signature, args):
         i64 = ir.IntType(64)
-        store = builder.store(builder.bitcast(args[1], i64), builder.inttoptr(args[0], i64.as_pointer()))
-        store.set_metadata("nontemporal", builder.module.add_metadata([ir.Constant(ir.IntType(32), 1)]))
+        store = builder.store(builder.bitcast(args[1], i64),
+                              builder.inttoptr(args[0], i64.as_pointer()))
+        store.set_metadata("nontemporal",
+                           builder.module.add_metadata([ir.Constant(ir.IntType(32), 1)]))
         return context.get_dummy_value()
     return types.void(addr, value), codegen
 

@@ -46,7 +46,8 @@ __all__ = [
 # --------------------------------------------------------------------------------------------
 # minimum jerk
 # --------------------------------------------------------------------------------------------
-def minimum_jerk_scalar(T: float, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def minimum_jerk_scalar(T: float,
+                        t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The normalised minimum-jerk profile and its time derivatives.
 
     ``s(t) = 10τ³ − 15τ⁴ + 6τ⁵``, ``τ = clip(t/T, 0, 1)``; ``ṡ = (30τ² − 60τ³ + 30τ⁴)/T``,
@@ -499,5 +500,6 @@ def grid_search_pid(evaluate: Callable[[float, float, float], GainResult],
     best = best_so_far()
     if best is None:
         reasons = sorted({r.reason for r in history})
-        raise RuntimeError(f"grid search: no feasible gain set among {len(history)} (rejected: {reasons})")
+        raise RuntimeError(f"grid search: no feasible gain set among {len(history)} "
+                           f"(rejected: {reasons})")
     return GridSearchResult(best=best, start=start_res, history=history)

@@ -20,8 +20,8 @@ the link placements):
   becomes a sphere at the visual origin.
 
 A URDF without any ``<visual>`` gets bones for every link, and so does a model whose URDF
-file is not at hand (:func:`model_bones`, from the Pinocchio model's joint placements). Colours: the visual's
-``<material><color rgba>`` (or the robot-level material of that name), else
+file is not at hand (:func:`model_bones`, from the Pinocchio model's joint placements).
+Colours: the visual's ``<material><color rgba>`` (or the robot-level material of that name), else
 :data:`DEFAULT_COLOR`. Every pose is in the model's root frame (:attr:`ArmModel.root_frame`,
 ``base_link`` for the human arm).
 """

@@ -440,7 +440,8 @@ class ArmModel:
         return np.triu(m) + np.triu(m, 1).T
 
     def nonlinear_effects(self, q, v) -> np.ndarray:
-        """:math:`C(\\theta,\\dot\\theta)\\dot\\theta + g(\\theta)` (N·m): ``rnea(q, v, 0)``, = −N."""
+        """:math:`C(\\theta,\\dot\\theta)\\dot\\theta + g(\\theta)` (N·m):
+        ``rnea(q, v, 0)``, = −N."""
         return pin.nonLinearEffects(self.model, self.data, _vec(q, self.n, "q"),
                                     _vec(v, self.n, "v")).copy()
 
@@ -464,7 +465,8 @@ class ArmModel:
                                               _vec(v, self.n, "v")))
 
     def potential_energy(self, q) -> float:
-        """:math:`V = -\\sum_i m_i\\, \\mathbf g \\cdot c_i(\\theta)` (J), 0 at the root's height."""
+        """:math:`V = -\\sum_i m_i\\, \\mathbf g \\cdot c_i(\\theta)` (J), 0 at the root's
+        height."""
         return float(pin.computePotentialEnergy(self.model, self.data, _vec(q, self.n, "q")))
 
     # ------------------------------------------------------------------ kinematics

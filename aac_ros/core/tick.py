@@ -167,8 +167,8 @@ def decode_joint_state(data: bytes, prefix: np.ndarray, layout: np.ndarray, inde
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel once, on tiny inputs."""
     z = np.zeros(1)
-    decode_joint_state(bytes(16), np.zeros(0, np.uint8), np.zeros(5, np.int64), np.zeros(1, np.intp),
-                       np.zeros(16, np.uint8), np.zeros(1), np.zeros(1))
+    decode_joint_state(bytes(16), np.zeros(0, np.uint8), np.zeros(5, np.int64),
+                       np.zeros(1, np.intp), np.zeros(16, np.uint8), np.zeros(1), np.zeros(1))
     track_step(z, np.zeros((1, 3)), z, 1.0, 1e-3, z, z, np.zeros(3), np.zeros(1))
     hold_step(1.0, 1.0, 1.0, 1e-3, 1.0, z, z, z, np.zeros(1), np.zeros(1))
     midstep_state(1e-3, z, z, z, np.zeros(1), np.zeros(1))

@@ -40,8 +40,9 @@ else the log time.
 
 SIGINT/SIGTERM: rclpy's signal handlers shut the context down, the executor returns (the
 callback being run finishes first: no ``KeyboardInterrupt`` half-way through a record) and
-:meth:`Recorder.close` (from ``run_node``) closes the bag (last chunk, MCAP summary, final ``metadata.yaml``). Per-topic counts
-are published on ``/diagnostics`` every ``diagnostics_period`` seconds.
+:meth:`Recorder.close` (from ``run_node``) closes the bag (last chunk, MCAP summary, final
+``metadata.yaml``). Per-topic counts are published on ``/diagnostics`` every
+``diagnostics_period`` seconds.
 """
 from __future__ import annotations
 

@@ -32,8 +32,9 @@ Modes (parameter ``mode``):
     command at all (on time or late) has arrived for ``command_timeout``, the **safe action**
     is applied — gravity compensation plus joint
     damping, ``τ = g(θ) − d·M(θ)·θ̇`` (a damping *rate* d in 1/s, so that the decay is the same
-    on heavy and light joints and the explicit integrator stays stable; clipped to the effort limits) — and reported on
-    ``/diagnostics`` (level WARN, ``safe_action: true``) until commands come back.
+    on heavy and light joints and the explicit integrator stays stable; clipped to the effort
+    limits) — and reported on ``/diagnostics`` (level WARN, ``safe_action: true``) until
+    commands come back.
 
 Bad commands are never integrated:
 
@@ -549,7 +550,8 @@ class SimArm(Node):
         self._wall0, self._ticks0 = wall, self.ticks
         reason = ""  # what is wrong now, for programs (as the planner's rejections)
         if self.mode == "lockstep":
-            level, message = OK, "lockstep: running" if self.ticks else "lockstep: waiting for commands"
+            level = OK
+            message = "lockstep: running" if self.ticks else "lockstep: waiting for commands"
         elif self.safe_active:
             level, reason = WARN, "no_command"
             message = (f"realtime: safe action (gravity compensation + damping), no command "

@@ -30,10 +30,10 @@ Markers that have nothing to show (no plan yet, an empty plan after a clock rest
 one point) are sent with action DELETE. Joint states are not taken one callback per message:
 the newest is read when the timer fires (:class:`~aac_ros.nodes.common.LatestMessage`).
 
-Parameters: ``urdf_path`` ('' = ``/robot_description`` if published, else the human arm), ``locked_joints``, ``rate`` (Hz, default 30), ``trail_duration``
-(s, 2), ``line_width`` (m, 0.006), ``markers_topic``, ``joint_states_topic``, ``plan_topic``,
-``goal_topic``, ``goal_point_topic``, ``plan_state_topic``, ``effort_limit_topic``; all
-read-only.
+Parameters: ``urdf_path`` ('' = ``/robot_description`` if published, else the human arm),
+``locked_joints``, ``rate`` (Hz, default 30), ``trail_duration`` (s, 2), ``line_width`` (m,
+0.006), ``markers_topic``, ``joint_states_topic``, ``plan_topic``, ``goal_topic``,
+``goal_point_topic``, ``plan_state_topic``, ``effort_limit_topic``; all read-only.
 """
 from __future__ import annotations
 
@@ -48,9 +48,9 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
-from aac_ros.nodes.common import (GOAL_QOS, LATCHED_QOS, STATE_QOS, declare, declare_model, positive,
-                                  run_node, set_stamp_ns, stamp_to_ns, steady_clock, topic_name,
-                                  LatestMessage, non_negative)
+from aac_ros.nodes.common import (GOAL_QOS, LATCHED_QOS, STATE_QOS, declare, declare_model,
+                                  positive, run_node, set_stamp_ns, stamp_to_ns, steady_clock,
+                                  topic_name, LatestMessage, non_negative)
 
 NODE_NAME = "viz"
 MARKER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
