@@ -2,7 +2,9 @@
 
 Checked against independent computations: the nominal level's trials equal the in-process
 flash-hogan trials of the same seeds; a mass scale of 1 changes nothing; the bootstrap interval
-holds the mean; a heavier arm makes every controller's error grow; the figures hold drawn data.
+holds the mean; a heavier arm makes every controller's error grow; AAC with offset-free
+re-planning does what one plan does on the nominal arm and better under a mismatch; the
+figures hold drawn data.
 """
 from __future__ import annotations
 
@@ -32,7 +34,8 @@ def test_robustness_quick_run(python, ros_env, tmp_path):
     import matplotlib.image as mpimg
 
     from aac_ros.core.model import ArmModel
-    from aac_ros.experiments.flash_hogan import TrialRunner, load_settings, prepare_moves, trial_seed
+    from aac_ros.experiments.flash_hogan import (TrialRunner, load_settings, prepare_moves,
+                                                 trial_seed)
 
     cfg = _tiny_config(tmp_path, midstep=True)
     out = tmp_path / "rob"
@@ -60,8 +63,20 @@ def test_robustness_quick_run(python, ros_env, tmp_path):
     for name in ("CTC", "CTC/MJ", "AAC"):
         assert rows["mass x1.5"]["controllers"][name]["error"]["mean"] > \
             nominal[name]["error"]["mean"], name
+    # offset-free re-planning: without a mismatch what one plan does (the estimate is ~0);
+    # with one, less error than the one plan
+    assert nominal["AAC re-plan"]["error"]["mean"] == pytest.approx(
+        nominal["AAC"]["error"]["mean"], rel=0.05)
+    for level in ("mass x1.5", "payload 1 kg", "friction"):
+        c = rows[level]["controllers"]
+        assert c["AAC re-plan"]["error"]["mean"] < c["AAC"]["error"]["mean"], level
+    assert res["settings"]["aac_replan"]["cost"] == "physical"
+    assert res["versions"]["git_commit"]
     assert len(res["verdicts"]) == 4 and all("nominal" in v for v in res["verdicts"])
-    assert (out / "table.md").read_text().count("\n") == 2 + 3 * len(rows)
+    assert all("AAC re-plan" in v for v in res["verdicts"])
+    assert (out / "table.md").read_text().count("\n") == 2 + 4 * len(rows)
+    header, *lines = (out / "trials.csv").read_text().splitlines()
+    assert sum(",AAC re-plan," in line for line in lines) == len(lines) // 4
     for png in ("error_vs_mismatch.png", "push_hand_paths.png", "front_worst.png"):
         img = mpimg.imread(out / png)
         assert img.std() > 0.05, png                           # not a blank canvas

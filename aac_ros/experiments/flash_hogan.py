@@ -295,6 +295,10 @@ class TrialRunner:
         # measured state.
         self.torque_map = TorqueMap(model, midstep_dt=s.dt if s.aac["torque_at_midstep"] else 0.0)
         self._aac_cache: dict[tuple[str, float], Any] = {}
+        #: further AAC controllers by name: ``factory(move)`` returns an object whose
+        #: ``acceleration(k, q, v)`` gives the commanded acceleration at plan step k (torques
+        #: by the same TorqueMap); e.g. the robustness study's offset-free re-planning
+        self.aac_variants: dict[str, Any] = {}
 
     # ---------------------------------------------------------------- controllers
     def ctc_controller(self, kind: str, move: Move, gains: Sequence[float]) -> Any:
@@ -349,6 +353,15 @@ class TrialRunner:
                 return tmap(q, v, tracker.acceleration(t0 + k * dt_ns, q, v))
 
             counter: Any = tmap
+        elif controller in self.aac_variants:
+            accel = self.aac_variants[controller](move).acceleration
+            tmap = self.torque_map
+            tmap.reset_counts()
+
+            def tick(k: int, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+                return tmap(q, v, accel(k, q, v))
+
+            counter = tmap
         else:
             ctc = self.ctc_controller(controller, move, gains)
             tick = ctc.step

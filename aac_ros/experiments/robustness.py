@@ -10,7 +10,10 @@ and the planner keep the URDF):
 * ``push``: a 15 N push on the hand, sideways (world y), for 50 ms at half the flight time.
 
 Controllers: CTC and CTC/MJ with the gains tuned on the nominal model (the flash-hogan study's
-grid search, the same settings), and AAC with its one plan. Per controller and level, over
+grid search, the same settings), AAC with its one plan, and "AAC re-plan": the same plan
+re-planned 100 times a second (``REPLAN``) with an estimated acceleration disturbance in the model
+(offset-free re-planning, :mod:`aac_ros.core.offset_free`; in-process only: the node stack has
+no such planner, so ``--through-ros`` skips it). Per controller and level, over
 moves × trials: the task error ∫_window |θ − ξ|² dt and the energy ∫ τ'τ dt (mean ± sd and a
 95 % bootstrap interval of the mean), the failure rate (the end error max_j |θ_j − ξ_j| above
 ``tolerance``, or unstable), and the peak torque. Output in ``--out``: ``results.json``,
@@ -32,8 +35,11 @@ import numpy as np
 
 from aac_ros.errors import UserError
 
-CONTROLLERS = ("ctc", "ctc_mj", "aac")
-LABELS = {"ctc": "CTC", "ctc_mj": "CTC/MJ", "aac": "AAC"}
+CONTROLLERS = ("ctc", "ctc_mj", "aac", "aac_replan")
+ROS_CONTROLLERS = ("ctc", "ctc_mj", "aac")   # what --through-ros can run (no re-plan node)
+LABELS = {"ctc": "CTC", "ctc_mj": "CTC/MJ", "aac": "AAC", "aac_replan": "AAC re-plan"}
+#: offset-free re-planning (:class:`aac_ros.core.offset_free.OffsetFreeReplanner`)
+REPLAN = {"replan_rate_hz": 100.0, "time_constant_s": 0.005, "cost": "physical", "row": "angle"}
 NOISE_C = 1.0
 TOLERANCE = 0.05   # rad (~3°): a trial fails when an end error exceeds it
 PUSH_FORCE = (0.0, 15.0, 0.0)  # N, world axes, on the hand
@@ -60,6 +66,45 @@ def _options(opts: dict, move: Any) -> dict:
     if opts.pop("push", False):
         opts["pushes"] = [Push("hand", PUSH_FORCE, 0.5 * move.flight, PUSH_DURATION)]
     return opts
+
+
+class ReplanFactory:
+    """``TrialRunner.aac_variants["aac_replan"]``: per move, an
+    :class:`~aac_ros.core.offset_free.OffsetFreeReplanner` of the move's AAC plan (the runner's
+    own policy; the problem it came from is rebuilt here for the re-plans and checked to give
+    the same feed-forward)."""
+
+    def __init__(self, runner: Any) -> None:
+        self.runner = runner
+        self._cache: dict[str, tuple] = {}
+
+    def _plan(self, move: Any) -> tuple:
+        from aac_ros.core import riccati
+        try:
+            from aac_ros.core.aac_problem import ReachWeights, reach_problem
+        except ImportError:                      # before riccati was split into modules
+            ReachWeights, reach_problem = riccati.ReachWeights, riccati.reach_problem
+
+        s = self.runner.s
+        policy, hold_K = self.runner.aac_policy(move)
+        weights = ReachWeights(**{key: s.aac[key] for key in
+                                  ("p_angle", "p_integral", "p_velocity", "q")})
+        problem = reach_problem(move.q_end[None, :], [move.flight], dt=s.dt, window=s.window,
+                                weights=weights)
+        solution = riccati.solve(problem)
+        if not np.array_equal(solution.w1, policy.w1):
+            raise RuntimeError(f"{move.name}: the rebuilt AAC problem is not the plan's")
+        return problem, solution, policy, hold_K
+
+    def __call__(self, move: Any) -> Any:
+        from aac_ros.core.offset_free import OffsetFreeReplanner
+
+        if move.name not in self._cache:
+            self._cache[move.name] = self._plan(move)
+        return OffsetFreeReplanner(*self._cache[move.name], self.runner.s.dt,
+                                   replan_rate=REPLAN["replan_rate_hz"],
+                                   time_constant=REPLAN["time_constant_s"],
+                                   cost=REPLAN["cost"], row=REPLAN["row"])
 
 
 def bootstrap_ci(x: Sequence[float], rng: np.random.Generator, n: int = 2000,
@@ -101,6 +146,7 @@ class Robustness:
         self.quick = quick
         self.levels = levels(quick)
         self.study = Study(self.model, self.s, progress=progress)
+        self.study.runner.aac_variants["aac_replan"] = ReplanFactory(self.study.runner)
         self.progress = progress
         self.trials: dict[str, dict[str, list]] = {}
         self.gains: dict[str, tuple] = {}
@@ -150,7 +196,7 @@ class Robustness:
                 sim_opts = _options(row[3], move)
                 for j in range(self.s.eval_trials):
                     seed = trial_seed(self.s.seed, "eval", 0, mi, j)
-                    for kind in CONTROLLERS:
+                    for kind in ROS_CONTROLLERS:
                         ros = runner.run(kind, move, NOISE_C, seed, gains=self.gains.get(kind),
                                          keep=True, sim_options=sim_opts)
                         ref = next(t for t in self.trials[label][kind]
@@ -167,13 +213,17 @@ class Robustness:
                 "agree_within_1_percent": all(d <= 0.01 for d in diffs.values())}
 
     def results(self) -> dict:
+        from aac_ros.experiments.flash_hogan import versions
+
         rng = np.random.default_rng(self.s.seed)
         out: dict[str, Any] = {"experiment": "robustness", "settings": {
             "noise_c": NOISE_C, "quick": self.quick, "moves": [m.name for m in self.study.moves],
             "eval_trials": self.s.eval_trials, "tolerance_rad": TOLERANCE,
             "push": {"frame": "hand", "force_N": PUSH_FORCE, "duration_s": PUSH_DURATION,
                      "start": "half the flight time"},
-            "gains_tuned_on_nominal": {LABELS[k]: v for k, v in self.gains.items()}},
+            "gains_tuned_on_nominal": {LABELS[k]: v for k, v in self.gains.items()},
+            "aac_replan": dict(REPLAN, law="offset-free re-planning: aac_ros.core.offset_free"),
+            "through_ros_controllers": [LABELS[k] for k in ROS_CONTROLLERS]},
             "levels": []}
         for family, label, value, opts in self.levels:
             row = {"family": family, "label": label, "value": value,
@@ -182,6 +232,7 @@ class Robustness:
                                    for k in CONTROLLERS}}
             out["levels"].append(row)
         out["verdicts"] = verdicts(out["levels"])
+        out["versions"] = versions()
         return out
 
 
@@ -229,7 +280,8 @@ def figures(exp: Robustness, res: dict, out: Path) -> list[str]:
     import matplotlib.pyplot as plt
 
     written = []
-    colours = {"CTC": "tab:blue", "CTC/MJ": "tab:orange", "AAC": "tab:green"}
+    colours = {"CTC": "tab:blue", "CTC/MJ": "tab:orange", "AAC": "tab:green",
+               "AAC re-plan": "tab:purple"}
     # 1. error against the mismatch level, per family with a numeric axis
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for ax, family, xlabel in ((axes[0], "mass", "mass and inertia scale"),
@@ -338,7 +390,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.perf_counter()
     progress = Progress(1)
     exp = Robustness(ns.quick, ns.seed, ns.config, progress)
-    ros_trials = (len(exp.study.moves) * exp.s.eval_trials * len(CONTROLLERS)
+    ros_trials = (len(exp.study.moves) * exp.s.eval_trials * len(ROS_CONTROLLERS)
                   if ns.through_ros else 0)
     progress.total = exp.planned_units() + ros_trials
     exp.run()
