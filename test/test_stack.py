@@ -75,7 +75,10 @@ def _stop(procs) -> None:
 @pytest.fixture(scope="class")
 def lockstep(tmp_path_factory):
     out = tmp_path_factory.mktemp("stack")
-    stack = Stack(out, "lockstep", record=False, log_to_files=True, env=dict(os.environ))
+    # paced at half real time (as the demo): the test's own Python subscriber must take every
+    # state (a 2000-deep queue) while the machine may be loaded
+    stack = Stack(out, "lockstep", record=False, log_to_files=True, env=dict(os.environ),
+                  extra={"sim_arm": ["-p", "lockstep_max_rate:=500.0"]})
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     # sim time: goal start times from /clock (the latest tick), not the (deep) state queue
@@ -427,7 +430,7 @@ def test_composed_stack_reaches_goal_and_records(ros_env, python, tmp_path):
     proc = subprocess.Popen(
         [python, "-m", "aac_ros.cli", "compose", "sim_arm", "controller", "planner", "recorder",
          "--sim-time", "--set", f"recorder.bag_path={bag}",
-         "--set", "sim_arm.lockstep_max_rate=1000.0"],
+         "--set", "sim_arm.lockstep_max_rate=500.0"],  # half real time: the test takes every state
         env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         start_new_session=True)
     ctx = rclpy.Context()

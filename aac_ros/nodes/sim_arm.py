@@ -330,11 +330,8 @@ class SimArm(Node):
     # ---- state publication ------------------------------------------------------------------
     def _publish_state(self) -> None:
         js = self._js
-        if self.mode == "lockstep":
-            t_ns = self._t_ns
-            self._clock_pub.publish(self._clock_enc.payload(t_ns))
-        else:
-            t_ns = self.get_clock().now().nanoseconds
+        lockstep = self.mode == "lockstep"
+        t_ns = self._t_ns if lockstep else self.get_clock().now().nanoseconds
         js.set_stamp_ns(t_ns)
         js.position[:] = self.sim.q
         js.velocity[:] = self.sim.v
@@ -342,6 +339,8 @@ class SimArm(Node):
         self._waiting_key = stamp_key_ns(t_ns)
         self._state_pub.publish(js.payload())
         self._published_ns = time.monotonic_ns()  # realtime: state → command latency
+        if lockstep:  # after the state: the controller computes while /clock goes out
+            self._clock_pub.publish(self._clock_enc.payload(t_ns))
 
     # ---- commands ---------------------------------------------------------------------------
     def _on_command(self, raw: bytes) -> None:
