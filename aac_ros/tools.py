@@ -57,6 +57,7 @@ def _number(data: dict, key: str, default, source: Path, positive: bool = False)
 def plan_main(argv: Sequence[str] | None = None) -> int:
     """``aac-ros plan GOAL.yaml --out policy.npz``."""
     from aac_ros.core import riccati
+    from aac_ros.core.aac_problem import ReachWeights, reach_problem
     from aac_ros.core.goal import parse_goals, validate_goal
     from aac_ros.core.model import ArmModel
 
@@ -76,7 +77,7 @@ def plan_main(argv: Sequence[str] | None = None) -> int:
     if not isinstance(wdata, dict) or set(wdata) - {"p_angle", "p_integral", "p_velocity", "q"}:
         raise UserError(f"{args.goal}: 'weights' takes p_angle, p_integral, p_velocity, q")
     try:
-        weights = riccati.ReachWeights(**{k: float(v) for k, v in wdata.items()})
+        weights = ReachWeights(**{k: float(v) for k, v in wdata.items()})
         weights.validate()
     except (TypeError, ValueError) as exc:
         raise UserError(f"{args.goal}: weights: {exc}") from None
@@ -94,8 +95,8 @@ def plan_main(argv: Sequence[str] | None = None) -> int:
         goal = validate_goal(names, positions, times, model_joint_names=model.joint_names,
                              lower=model.position_lower, upper=model.position_upper, now=0.0,
                              max_horizon=float("inf"), window=window, goal_id=specs[0].goal_id)
-        problem = riccati.reach_problem(goal.targets, goal.times, dt=dt, window=window,
-                                        weights=weights, noise_c=noise_c, discount=discount)
+        problem = reach_problem(goal.targets, goal.times, dt=dt, window=window,
+                                weights=weights, noise_c=noise_c, discount=discount)
     except ValueError as exc:
         raise UserError(f"{args.goal}: {exc}") from None
     solution = riccati.solve(problem)

@@ -20,6 +20,8 @@ import numpy as np
 import pytest
 
 from aac_ros.core import riccati as R
+from aac_ros.core.aac_problem import reach_problem, zoh
+from aac_ros.core.hold import hold_gains
 from aac_ros.core.model import ArmModel, TorqueMap
 from aac_ros.core.policy import Policy, PolicyTracker
 from aac_ros.core.simulate import Simulator
@@ -39,11 +41,11 @@ def _reach(arm, flight=0.6):
                  arm.position_lower, arm.position_upper)
     target = np.clip(q0 + np.array([0.4, 0.2, -0.2, 0.5, -0.3, 0.1, 0.1]),
                      arm.position_lower, arm.position_upper)
-    problem = R.reach_problem(target[None], [flight], dt=H, window=0.3)
+    problem = reach_problem(target[None], [flight], dt=H, window=0.3)
     solution = R.solve(problem)
     X = solution.expected_trajectory(np.concatenate([q0, np.zeros(2 * n)]))
     policy = Policy.from_solution(solution, problem.y[:, :, 0], target, 1, start_ns=0)
-    tracker = PolicyTracker(n, R.hold_gains(H))
+    tracker = PolicyTracker(n, hold_gains(H))
     tracker.set_policy(policy)
     return q0, target, problem, solution, X, policy, tracker
 
@@ -58,7 +60,7 @@ def _run(arm, integrator="rk4", midstep=True, flight=0.6):
     drift = np.zeros(T + 1)
     for k in range(T):
         sigma = problem.gate[k]
-        A, B, D = R.zoh(H, n, sigma)
+        A, B, D = zoh(H, n, sigma)
         x = np.concatenate([sim.q, tracker._integral, sim.v])
         u = tracker.acceleration(k * 1_000_000, sim.q, sim.v)
         assert tracker.mode == "tracking"
@@ -94,11 +96,11 @@ def test_without_gravity_and_coriolis_compensation_the_plan_is_not_followed(arm)
     n = arm.n
     q0 = np.array([0.3, 0.4, 0.1, 0.9, 0.2, 0.1, 0.0])
     target = q0 + 0.2
-    problem = R.reach_problem(target[None], [0.4], dt=H, window=0.1)
+    problem = reach_problem(target[None], [0.4], dt=H, window=0.1)
     solution = R.solve(problem)
     X = solution.expected_trajectory(np.concatenate([q0, np.zeros(2 * n)]))
     policy = Policy.from_solution(solution, problem.y[:, :, 0], target, 1, start_ns=0)
-    tracker = PolicyTracker(n, R.hold_gains(H))
+    tracker = PolicyTracker(n, hold_gains(H))
     tracker.set_policy(policy)
     sim = Simulator(arm, dt=H, q0=q0, joint_limit_stop=False)
     worst = 0.0

@@ -192,7 +192,8 @@ def _held(stack):
 
 def _reach_policy(m, plan_id: int, start_ns: int) -> np.ndarray:
     from aac_ros.core.policy import Policy
-    from aac_ros.core.riccati import ReachWeights, reach_problem, solve
+    from aac_ros.core.aac_problem import ReachWeights, reach_problem
+    from aac_ros.core.riccati import solve
 
     target = _target(m, 0.2)
     problem = reach_problem(target[None, :], np.array([0.5]), dt=1e-3, window=0.3,

@@ -85,7 +85,8 @@ def test_quick_outputs_exist_and_are_consistent(quick_run):
     for kind in CONTROLLERS:
         sel = [r for r in rows if r["controller"] == kind and float(r["noise_c"]) == table1_c
                and r["unstable"] == "0"]
-        assert len(sel) == res["controllers"][kind]["trials"] - res["controllers"][kind]["unstable_trials"]
+        ctl = res["controllers"][kind]
+        assert len(sel) == ctl["trials"] - ctl["unstable_trials"]
         err = np.array([float(r["error_rad2s"]) for r in sel])
         en = np.array([float(r["energy"]) for r in sel])
         assert res["controllers"][kind]["error_mean"] == pytest.approx(err.mean(), rel=1e-5)
@@ -111,7 +112,8 @@ def test_quick_gain_search_respects_its_rules(quick_run):
             gs = level["controllers"][kind]["grid_search"]
             assert gs["best"]["ok"] and gs["best"]["error"] <= gs["start"]["error"]
             g = level["controllers"][kind]["gains"]
-            assert (g["Kp"], g["Kv"], g["Ki"]) == (gs["best"]["Kp"], gs["best"]["Kv"], gs["best"]["Ki"])
+            best = gs["best"]
+            assert (g["Kp"], g["Kv"], g["Ki"]) == (best["Kp"], best["Kv"], best["Ki"])
             assert level["controllers"][kind]["saturation_fraction_mean"] <= 0.05
 
 
@@ -152,7 +154,8 @@ def test_front_interpolation_is_exact_for_a_power_law():
 
 def test_runner_aac_follows_its_plan_and_trials_are_reproducible():
     """In-process trial runner: noiseless AAC = the plan's mean trajectory; seeds reproduce."""
-    from aac_ros.core import riccati
+    from aac_ros.core.aac_problem import reach_problem
+    from aac_ros.core.riccati import solve
     from aac_ros.core.model import ArmModel
     from aac_ros.experiments.flash_hogan import TrialRunner, load_settings, prepare_moves
 
@@ -161,8 +164,8 @@ def test_runner_aac_follows_its_plan_and_trials_are_reproducible():
     move = prepare_moves(arm, s)[0]
     runner = TrialRunner(arm, s)
     tr = runner.run("aac", move, 0.0, 0, keep=True)
-    pr = riccati.reach_problem(move.q_end[None], [move.flight], dt=s.dt, window=s.window)
-    plan = riccati.solve(pr).expected_trajectory(np.concatenate([move.q_start, np.zeros(14)]))
+    pr = reach_problem(move.q_end[None], [move.flight], dt=s.dt, window=s.window)
+    plan = solve(pr).expected_trajectory(np.concatenate([move.q_start, np.zeros(14)]))
     assert np.abs(tr.q - plan[:, :arm.n]).max() < 1e-4
     assert np.abs(tr.q[-1] - move.q_end).max() < 1e-3
     # hand ends at the target hand position

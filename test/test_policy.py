@@ -5,13 +5,15 @@ import numpy as np
 import pytest
 
 from aac_ros.core import riccati as R
+from aac_ros.core.aac_problem import reach_problem
+from aac_ros.core.hold import hold_gains
 from aac_ros.core.policy import Policy, PolicyTracker
 
 
 def _plan(n=3, seed=0):
     rng = np.random.default_rng(seed)
     targets = rng.uniform(-1, 1, (2, n))
-    pr = R.reach_problem(targets, [0.3, 0.6], dt=1e-3, window=0.1)
+    pr = reach_problem(targets, [0.3, 0.6], dt=1e-3, window=0.1)
     sol = R.solve(pr)
     pol = Policy.from_solution(sol, pr.y[:, :, 0], targets[-1], plan_id=7, start_ns=12_345_000_000)
     return pr, sol, pol
@@ -60,7 +62,7 @@ def test_per_joint_layout_is_the_same_policy_in_fewer_values():
     rng = np.random.default_rng(0)
     trackers = []
     for layout in ("full", "per_joint"):
-        tr = PolicyTracker(n, R.hold_gains(1e-3))
+        tr = PolicyTracker(n, hold_gains(1e-3))
         tr.set_policy(Policy.from_array(pol.to_array(layout)))
         trackers.append(tr)
     for i in range(0, T, 97):
@@ -100,7 +102,7 @@ def test_tracker_reproduces_expected_trajectory_on_exact_double_integrator():
     n = pr.n
     x0 = np.concatenate([np.array([0.2, -0.1, 0.05]), np.zeros(n), np.array([0.1, 0.0, -0.2])])
     X = sol.expected_trajectory(x0)
-    tr = PolicyTracker(n, R.hold_gains(1e-3))
+    tr = PolicyTracker(n, hold_gains(1e-3))
     tr.set_policy(pol)
     q, v = x0[:n].copy(), x0[2 * n:].copy()
     h = 1e-3
@@ -118,7 +120,7 @@ def test_tracker_reproduces_expected_trajectory_on_exact_double_integrator():
 
 def test_tracker_holds_without_plan_and_enters_late_plans_at_the_right_step():
     _, _, pol = _plan()
-    tr = PolicyTracker(pol.n, R.hold_gains(1e-3))
+    tr = PolicyTracker(pol.n, hold_gains(1e-3))
     q0 = np.array([0.3, 0.2, 0.1])
     u = tr.acceleration(0, q0, np.zeros(3))
     assert tr.mode == "holding" and np.allclose(u, 0) and np.allclose(tr.hold_target, q0)
@@ -133,7 +135,7 @@ def test_tracker_holds_without_plan_and_enters_late_plans_at_the_right_step():
 
 
 def test_hold_regulator_converges_on_exact_plant():
-    tr = PolicyTracker(2, R.hold_gains(1e-3))
+    tr = PolicyTracker(2, hold_gains(1e-3))
     target = np.array([0.5, -0.4])
     tr.set_hold_target(target)
     q, v, h = np.zeros(2), np.zeros(2), 1e-3

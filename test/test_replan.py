@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 
 from aac_ros.core import riccati as R
+from aac_ros.core.aac_problem import reach_problem
+from aac_ros.core.hold import hold_gains
 from aac_ros.core.model import ArmModel, TorqueMap
 from aac_ros.core.policy import Policy, PolicyTracker, tail_array, tail_of
 from aac_ros.core.safety import SafeController, SafetyLimits
@@ -38,7 +40,7 @@ def _multi_point(n=3):
     """Two targets with a flight between their windows: θ̄ is non-zero from the first window."""
     rng = np.random.default_rng(3)
     targets = rng.uniform(-0.8, 0.8, (2, n))
-    return R.reach_problem(targets, [0.4, 0.9], dt=DT, window=0.3), targets
+    return reach_problem(targets, [0.4, 0.9], dt=DT, window=0.3), targets
 
 
 def _mpc_policy(problem, m, plan_id, start_ns, final_target):
@@ -77,7 +79,7 @@ def test_feedforward_does_not_depend_on_the_state_but_on_the_targets():
     """What w1 depends on: the targets (retarget changes it), never x0 (solve takes none)."""
     problem, targets = _multi_point()
     sol = R.solve(problem)
-    other = R.retarget(sol, R.reach_problem(targets + 0.1, [0.4, 0.9], dt=DT, window=0.3))
+    other = R.retarget(sol, reach_problem(targets + 0.1, [0.4, 0.9], dt=DT, window=0.3))
     assert np.abs(other.w1 - sol.w1).max() > 1.0          # new targets: new feed-forward
     np.testing.assert_array_equal(other.K_joint, sol.K_joint)  # the same gains
 
@@ -165,7 +167,7 @@ def test_replanned_policy_from_the_predicted_state_gives_the_original_commands()
     sol = R.solve(problem)
     start = 5 * 10**9
     pol = Policy.from_solution(sol, problem.y[:, :, 0], targets[-1], 4, start)
-    T, K = pol.steps, R.hold_gains(DT)
+    T, K = pol.steps, hold_gains(DT)
     # the plan's own prediction from x0 = 0: commands and states (θ̄ non-zero after 0.4 s)
     X = sol.expected_trajectory(np.zeros(3 * problem.n))
     U_plan = sol.w1 + np.einsum("kij,kj->ki", sol.w2, X[:-1])
@@ -218,7 +220,7 @@ def _arm_run(arm, policy, problem, *, replan, every=10, push=True):
     "reset_integral" (the tail as a new plan: θ̄ re-anchored at 0)."""
     pushes = [Push("forearm", (0.0, 0.0, 15.0), 0.3, 0.05)] if push else []
     sim = Simulator(arm, dt=DT, q0=Q0, pushes=pushes)
-    tracker = PolicyTracker(arm.n, R.hold_gains(DT), dt=DT)
+    tracker = PolicyTracker(arm.n, hold_gains(DT), dt=DT)
     tracker.set_policy(policy)
     tmap = TorqueMap(arm, midstep_dt=DT)
     data = policy.to_array()
@@ -243,7 +245,7 @@ def test_replanning_after_a_push_gives_the_original_policy_final_error(arm):
     exactly the same error. This checks that equality on the nonlinear arm after a push, and
     that re-anchoring θ̄ (the one thing a re-plan could change here) is no real gain."""
     target = _reach_target()
-    problem = R.reach_problem(target[None], [0.8], dt=DT, window=0.3)
+    problem = reach_problem(target[None], [0.8], dt=DT, window=0.3)
     policy = Policy.from_solution(R.solve(problem), problem.y[:, :, 0], target, 5, 0)
     calm, _ = _arm_run(arm, policy, problem, replan=None, push=False)
     q0, _ = _arm_run(arm, policy, problem, replan=None)
@@ -264,13 +266,13 @@ def test_replanning_after_a_push_gives_the_original_policy_final_error(arm):
 
 def _simple_policy(plan_id=9, start_ns=10 * 10**9):
     target = np.array([0.3, -0.2])
-    problem = R.reach_problem(target[None], [0.2], dt=DT, window=0.1)
+    problem = reach_problem(target[None], [0.2], dt=DT, window=0.1)
     return Policy.from_solution(R.solve(problem), problem.y[:, :, 0], target, plan_id, start_ns)
 
 
 def test_a_replan_waits_for_its_start_and_carries_the_integral():
     pol = _simple_policy()
-    tr = PolicyTracker(2, R.hold_gains(DT), dt=DT)
+    tr = PolicyTracker(2, hold_gains(DT), dt=DT)
     tr.set_policy(pol)
     q, v = np.array([0.29, -0.21]), np.zeros(2)
     for k in range(250):   # into the window: θ̄ integrates
@@ -307,9 +309,9 @@ def test_a_replan_waits_for_its_start_and_carries_the_integral():
 def test_safe_controller_takes_replans_and_ignores_those_of_a_faulted_or_finished_plan(arm):
     limits = SafetyLimits.for_model(arm, dt=DT)
     target = _reach_target()
-    problem = R.reach_problem(target[None], [0.3], dt=DT, window=0.1)
+    problem = reach_problem(target[None], [0.3], dt=DT, window=0.1)
     pol = Policy.from_solution(R.solve(problem), problem.y[:, :, 0], target, 3, 0)
-    ctl = SafeController(PolicyTracker(arm.n, R.hold_gains(DT), dt=DT),
+    ctl = SafeController(PolicyTracker(arm.n, hold_gains(DT), dt=DT),
                          TorqueMap(arm, limits.effort, midstep_dt=DT), limits)
     q, v = Q0.copy(), np.zeros(arm.n)
     assert ctl.offer_policy(pol) is None

@@ -13,6 +13,12 @@ import pytest
 import scipy.linalg
 
 from aac_ros.core import riccati as R
+from aac_ros.core.aac_problem import (AACProblem, discount_factor, reach_problem, ReachWeights,
+                                      SeparableAACProblem, zoh, zoh_joint)
+from aac_ros.core.dense import solve_dense
+from aac_ros.core.hold import hold_gains, HOLD_WEIGHTS
+from aac_ros.core.solution import AACSolution
+from aac_ros.core.sweep_kernels import _FUSED_MAX_JOINTS, BackgroundWarmUp, warm_up
 
 
 def _spd(rng, m, scale=1.0, psd_rank=None):
@@ -36,10 +42,10 @@ def random_problem(rng, n=2, T=25, dt=0.05, discount=None, with_omega=True, with
     k = rng.standard_normal((T, N)) if with_k else None
     g = (rng.random(T) < 0.5).astype(float) if gate else None
     c = rng.standard_normal((N, 2)) if noise else None
-    return R.AACProblem(dt, p, q, y, omega, k, g, discount, c=c)
+    return AACProblem(dt, p, q, y, omega, k, g, discount, c=c)
 
 
-def stacked_qp(pr: R.AACProblem, x0: np.ndarray) -> np.ndarray:
+def stacked_qp(pr: AACProblem, x0: np.ndarray) -> np.ndarray:
     """Minimise the deterministic cost over all T controls at once by linear least squares.
 
     X = F x0 + G U + e (the stacked ZOH dynamics); cost = Σ γ^k h |L_k'(x_k − y_k)|² +
@@ -47,12 +53,12 @@ def stacked_qp(pr: R.AACProblem, x0: np.ndarray) -> np.ndarray:
     """
     T, n, h = pr.steps, pr.n, pr.dt
     N = 3 * n
-    gam = R.discount_factor(h, pr.discount)
+    gam = discount_factor(h, pr.discount)
     # affine map U -> x_k, built step by step
     Xc = [np.zeros((N, T * n))]
     Xo = [x0.astype(float)]
     for t in range(T):
-        A, B, D = R.zoh(h, n, pr.gate[t])
+        A, B, D = zoh(h, n, pr.gate[t])
         Ct = A @ Xc[-1]
         Ct[:, t * n:(t + 1) * n] += B
         Xc.append(Ct)
@@ -75,13 +81,13 @@ def stacked_qp(pr: R.AACProblem, x0: np.ndarray) -> np.ndarray:
     return U.reshape(T, n)
 
 
-def rollout_controls(sol: R.AACSolution, pr: R.AACProblem, x0):
+def rollout_controls(sol: AACSolution, pr: AACProblem, x0):
     X = sol.expected_trajectory(x0)
     return np.stack([sol.control(X[t], t) for t in range(pr.steps)]), X
 
 
-def deterministic_cost(pr: R.AACProblem, X, U):
-    gam = R.discount_factor(pr.dt, pr.discount)
+def deterministic_cost(pr: AACProblem, X, U):
+    gam = discount_factor(pr.dt, pr.discount)
     J = 0.0
     for t in range(pr.steps + 1):
         e = X[t] - pr.y[t]
@@ -97,10 +103,11 @@ def deterministic_cost(pr: R.AACProblem, X, U):
 @pytest.mark.parametrize("extras", [False, True])
 def test_sweep_equals_stacked_least_squares_qp(seed, discount, extras):
     rng = np.random.default_rng(seed)
-    pr = random_problem(rng, n=2, T=20, discount=discount, with_omega=extras, with_k=extras, gate=extras)
+    pr = random_problem(rng, n=2, T=20, discount=discount, with_omega=extras, with_k=extras,
+                        gate=extras)
     x0 = rng.standard_normal(3 * pr.n)
     U_qp = stacked_qp(pr, x0)
-    for solver in (R.solve_dense, R.solve):
+    for solver in (solve_dense, R.solve):
         sol = solver(pr)
         U, X = rollout_controls(sol, pr, x0)
         rel = np.abs(U - U_qp).max() / np.abs(U_qp).max()
@@ -112,11 +119,11 @@ def test_sweep_equals_stacked_least_squares_qp(seed, discount, extras):
 
 # n = 4 takes the kernel's fused small-n pass, n = 13 (>= _FUSED_MAX_JOINTS) the row passes,
 # dgemm into P's upper blocks and the streamed gains
-@pytest.mark.parametrize("n", [4, R._FUSED_MAX_JOINTS + 1])
+@pytest.mark.parametrize("n", [4, _FUSED_MAX_JOINTS + 1])
 def test_fast_coupled_kernel_equals_dense_reference(n):
     rng = np.random.default_rng(42)
     pr = random_problem(rng, n=n, T=60, dt=0.01, discount=0.7, noise=True)
-    a, b = R.solve_dense(pr), R.solve(pr)
+    a, b = solve_dense(pr), R.solve(pr)
     np.testing.assert_allclose(b.w2, a.w2, rtol=1e-9, atol=1e-9 * np.abs(a.w2).max())
     np.testing.assert_allclose(b.w1, a.w1, rtol=1e-9, atol=1e-9 * np.abs(a.w1).max())
     np.testing.assert_allclose(b.s, a.s, rtol=1e-9, atol=1e-9 * np.abs(a.s).max())
@@ -127,7 +134,7 @@ def test_fast_coupled_kernel_equals_dense_reference(n):
     assert np.array_equal(b.P[0], b._P0)
 
 
-@pytest.mark.parametrize("n", [3, R._FUSED_MAX_JOINTS + 2])
+@pytest.mark.parametrize("n", [3, _FUSED_MAX_JOINTS + 2])
 def test_fast_coupled_kernel_equals_stacked_qp(n):
     rng = np.random.default_rng(n)
     pr = random_problem(rng, n=n, T=15, discount=0.4)
@@ -143,7 +150,7 @@ def test_zoh_is_the_matrix_exponential():
         a = np.zeros((3 * n, 3 * n))
         a[:n, 2 * n:] = np.eye(n)
         a[n:2 * n, :n] = gate * np.eye(n)
-        A, B, D = R.zoh(h, n, gate)
+        A, B, D = zoh(h, n, gate)
         # augmented exponential gives both e^{ah} and ∫e^{as}ds
         M = np.zeros((6 * n, 6 * n))
         M[:3 * n, :3 * n] = a
@@ -161,20 +168,20 @@ def test_long_horizon_converges_to_dare(coupled):
     N = 3 * n
     if coupled:
         Qs, Rs = _spd(rng, N, 5.0), _spd(rng, n)
-        pr = R.AACProblem(dt, np.broadcast_to(Qs, (T + 1, N, N)), np.broadcast_to(Rs, (T, n, n)),
+        pr = AACProblem(dt, np.broadcast_to(Qs, (T + 1, N, N)), np.broadcast_to(Rs, (T, n, n)),
                           np.zeros((T + 1, N)))
-        A, B, _ = R.zoh(dt, n)
+        A, B, _ = zoh(dt, n)
         sol = R.solve(pr)
         K0 = -sol.w2[0]
         Pd = scipy.linalg.solve_discrete_are(A, B, dt * Qs, dt * Rs)
         Kd = np.linalg.solve(dt * Rs + B.T @ Pd @ B, B.T @ Pd @ A)
     else:
-        w = R.ReachWeights(p_angle=500.0, p_integral=100.0, p_velocity=10.0, q=0.1)
-        pr = R.SeparableAACProblem(dt, n, np.broadcast_to(w.p_joint(), (T + 1, 1, 3, 3)),
+        w = ReachWeights(p_angle=500.0, p_integral=100.0, p_velocity=10.0, q=0.1)
+        pr = SeparableAACProblem(dt, n, np.broadcast_to(w.p_joint(), (T + 1, 1, 3, 3)),
                                    np.full((T, 1), w.q), np.zeros((T + 1, n, 3)))
         sol = R.solve(pr)
         K0 = sol.K_joint[0, 0]
-        Kd = R.hold_gains(dt, w)
+        Kd = hold_gains(dt, w)
         Pd = None
     np.testing.assert_allclose(K0, Kd, rtol=1e-7, atol=1e-9)
     if Pd is not None:
@@ -186,10 +193,10 @@ def test_separable_fast_path_equals_coupled_on_paper_weights():
     n = 7
     start = rng.uniform(-0.5, 0.5, n)
     targets = np.stack([rng.uniform(-1, 1, n), rng.uniform(-1, 1, n)])
-    pr = R.reach_problem(targets, [0.6, 1.0], dt=1e-3, window=0.3, noise_c=10.0, discount=2.0)
+    pr = reach_problem(targets, [0.6, 1.0], dt=1e-3, window=0.3, noise_c=10.0, discount=2.0)
     fast = R.solve(pr)
     coupled_pr = pr.to_coupled()
-    for ref in (R.solve(coupled_pr), R.solve_dense(coupled_pr)):
+    for ref in (R.solve(coupled_pr), solve_dense(coupled_pr)):
         for name in ("w1", "w2", "P", "s"):
             a, b = getattr(fast, name), getattr(ref, name)
             err = np.abs(a - b).max() / max(np.abs(b).max(), 1e-300)
@@ -203,8 +210,8 @@ def test_separable_fast_path_equals_coupled_on_paper_weights():
 def test_retarget_equals_full_solve():
     rng = np.random.default_rng(9)
     n = 7
-    a = R.reach_problem(rng.uniform(-1, 1, (1, n)), [0.5], noise_c=3.0)
-    b = R.reach_problem(rng.uniform(-1, 1, (1, n)), [0.5], noise_c=3.0)
+    a = reach_problem(rng.uniform(-1, 1, (1, n)), [0.5], noise_c=3.0)
+    b = reach_problem(rng.uniform(-1, 1, (1, n)), [0.5], noise_c=3.0)
     sol_a = R.solve(a)
     for prob, base in ((b, sol_a), (b.to_coupled(), R.solve(a.to_coupled()))):
         re, full = R.retarget(base, prob), R.solve(prob)
@@ -213,17 +220,17 @@ def test_retarget_equals_full_solve():
         np.testing.assert_allclose(re.const, full.const, rtol=1e-10)
 
 
-def _closed_loop_costs(pr: R.AACProblem, sol: R.AACSolution, x0, runs, rng):
+def _closed_loop_costs(pr: AACProblem, sol: AACSolution, x0, runs, rng):
     """Realised discounted cost of the closed loop under the problem's noise (c, h)."""
     T, n, h = pr.steps, pr.n, pr.dt
     N = 3 * n
-    gam = R.discount_factor(h, pr.discount)
+    gam = discount_factor(h, pr.discount)
     m = pr.c.shape[1]
     X = np.tile(x0, (runs, 1))
     J = np.zeros(runs)
     w2 = sol.w2
     for t in range(T):
-        A, B, D = R.zoh(h, n, pr.gate[t])
+        A, B, D = zoh(h, n, pr.gate[t])
         U = sol.w1[t] + X @ w2[t].T
         e = X - pr.y[t]
         J += gam ** t * h * (np.einsum("ri,ij,rj->r", e, pr.p[t], e)
@@ -247,7 +254,7 @@ def test_monte_carlo_cost_matches_value_function_additive_noise():
     se = J.std(ddof=1) / np.sqrt(J.size)
     assert abs(J.mean() - sol.value(x0)) <= 3 * se, (J.mean(), sol.value(x0), se)
     # the noise matters: without its trace term the prediction would be far off
-    assert abs(J.mean() - R.solve(R.AACProblem(pr.dt, pr.p, pr.q, pr.y, pr.omega, pr.k, pr.gate,
+    assert abs(J.mean() - R.solve(AACProblem(pr.dt, pr.p, pr.q, pr.y, pr.omega, pr.k, pr.gate,
                                                pr.discount)).value(x0)) > 10 * se
 
 
@@ -255,13 +262,14 @@ def test_control_dependent_noise_aware_gains_beat_certainty_equivalent():
     rng = np.random.default_rng(5)
     n, T, dt = 2, 40, 0.05
     N = 3 * n
-    pr0 = random_problem(rng, n=n, T=T, dt=dt, with_omega=False, with_k=False, gate=False, noise=True)
+    pr0 = random_problem(rng, n=n, T=T, dt=dt, with_omega=False, with_k=False, gate=False,
+                         noise=True)
     hn = np.zeros((n, N, n))
     for j in range(n):
         hn[j, 2 * n + j, j] = 0.3          # multiplicative noise on joint j's own acceleration
-    pr = R.AACProblem(dt, pr0.p, pr0.q, pr0.y, None, None, None, None, c=pr0.c, h=hn)
+    pr = AACProblem(dt, pr0.p, pr0.q, pr0.y, None, None, None, None, c=pr0.c, h=hn)
     aware = R.solve(pr)
-    naive = R.solve(R.AACProblem(dt, pr0.p, pr0.q, pr0.y, None, None, None, None, c=pr0.c))
+    naive = R.solve(AACProblem(dt, pr0.p, pr0.q, pr0.y, None, None, None, None, c=pr0.c))
     x0 = 2 * rng.standard_normal(N)
     Ja = _closed_loop_costs(pr, aware, x0, 20000, np.random.default_rng(1))
     Jn = _closed_loop_costs(pr, naive, x0, 20000, np.random.default_rng(1))
@@ -272,7 +280,7 @@ def test_control_dependent_noise_aware_gains_beat_certainty_equivalent():
 
 
 def test_reach_problem_schedule_and_gate():
-    pr = R.reach_problem(np.array([[1.0, -1.0], [0.5, 0.2]]), [0.2, 0.5], dt=0.01, window=0.1)
+    pr = reach_problem(np.array([[1.0, -1.0], [0.5, 0.2]]), [0.2, 0.5], dt=0.01, window=0.1)
     assert pr.steps == 60
     t = np.arange(61) * 0.01
     win = pr.p[:, 0, 0, 0] > 0
@@ -288,37 +296,38 @@ def test_reach_problem_schedule_and_gate():
 ])
 def test_bad_weights_raise(bad, match):
     with pytest.raises(ValueError, match=match):
-        R.reach_problem(np.zeros((1, 2)), [0.5], weights=R.ReachWeights(**bad))
+        reach_problem(np.zeros((1, 2)), [0.5], weights=ReachWeights(**bad))
 
 
 def test_validation_errors_are_specific():
     rng = np.random.default_rng(0)
     pr = random_problem(rng, n=2, T=5)
     with pytest.raises(ValueError, match="positive definite"):
-        R.AACProblem(pr.dt, pr.p, -pr.q, pr.y)
+        AACProblem(pr.dt, pr.p, -pr.q, pr.y)
     with pytest.raises(ValueError, match="shape"):
-        R.AACProblem(pr.dt, pr.p[:-1], pr.q, pr.y)
+        AACProblem(pr.dt, pr.p[:-1], pr.q, pr.y)
     y = pr.y.copy()
     y[2, 1] = np.nan
     with pytest.raises(ValueError, match="NaN or inf"):
-        R.AACProblem(pr.dt, pr.p, pr.q, y)
+        AACProblem(pr.dt, pr.p, pr.q, y)
     with pytest.raises(ValueError, match="whole number of steps"):
-        R.reach_problem(np.zeros((1, 2)), [0.5005], dt=1e-3, window=0.3001)
+        reach_problem(np.zeros((1, 2)), [0.5005], dt=1e-3, window=0.3001)
     with pytest.raises(ValueError, match="strictly increasing"):
-        R.reach_problem(np.zeros((2, 2)), [0.5, 0.5])
+        reach_problem(np.zeros((2, 2)), [0.5, 0.5])
     with pytest.raises(ValueError, match="semi-definite"):
         p = pr.p.copy()
         p[1] = -np.eye(6)
-        R.AACProblem(pr.dt, p, pr.q, pr.y)
+        AACProblem(pr.dt, p, pr.q, pr.y)
 
 
 def test_hold_gains_stabilise_and_match_dare():
-    w = R.HOLD_WEIGHTS
-    K = R.hold_gains(1e-3, w)
-    A3, B3, _ = R.zoh_joint(1e-3)
+    w = HOLD_WEIGHTS
+    K = hold_gains(1e-3, w)
+    A3, B3, _ = zoh_joint(1e-3)
     Acl = A3 - np.outer(B3, K)
     assert np.max(np.abs(np.linalg.eigvals(Acl))) < 1.0
-    P = scipy.linalg.solve_discrete_are(A3, B3[:, None], 1e-3 * w.p_joint(), np.array([[1e-3 * w.q]]))
+    P = scipy.linalg.solve_discrete_are(A3, B3[:, None], 1e-3 * w.p_joint(),
+                                        np.array([[1e-3 * w.q]]))
     # DARE residual is zero for the returned gain
     res = A3.T @ P @ A3 - P + 1e-3 * w.p_joint() - (A3.T @ P @ B3[:, None]) @ K[None, :]
     assert np.abs(res).max() <= 1e-8 * np.abs(P).max()
@@ -331,13 +340,13 @@ def test_numpy_path_equals_numba_kernels(shared):
     ω, noise and a discount; retarget on a numpy solution stays on numpy."""
     rng = np.random.default_rng(7)
     n = 7
-    pr = R.reach_problem(rng.uniform(-1, 1, (3, n)), [0.4, 0.8, 1.3], dt=1e-3, window=0.3,
+    pr = reach_problem(rng.uniform(-1, 1, (3, n)), [0.4, 0.8, 1.3], dt=1e-3, window=0.3,
                          noise_c=0.2, discount=1.5)
     if not shared:
         scale = rng.uniform(0.5, 2.0, n)
         p = np.broadcast_to(pr.p, (pr.steps + 1, n, 3, 3)) * scale[None, :, None, None]
         q = np.broadcast_to(pr.q, (pr.steps, n)) * rng.uniform(0.5, 2.0, n)
-        pr = R.SeparableAACProblem(pr.dt, n, p, q, pr.y, rng.standard_normal((pr.steps, n)),
+        pr = SeparableAACProblem(pr.dt, n, p, q, pr.y, rng.standard_normal((pr.steps, n)),
                                    pr.k, pr.gate, pr.discount, pr.c)
     fast, slow = R.solve(pr), R.solve(pr, fast=False)
     assert slow._numpy and not fast._numpy
@@ -363,8 +372,8 @@ def test_numpy_path_equals_numba_kernels(shared):
 
 
 def test_background_warm_up_reports_ready():
-    warm = R.BackgroundWarmUp(("separable",))
+    warm = BackgroundWarmUp(("separable",))
     assert warm.wait(600)
     assert warm.ready and warm.error is None and warm.seconds >= 0
     with pytest.raises(ValueError, match="unknown kernel group"):
-        R.warm_up(("nope",))
+        warm_up(("nope",))

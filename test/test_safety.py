@@ -14,7 +14,9 @@ from hypothesis import strategies as st
 from aac_ros.core import safety
 from aac_ros.core.model import ArmModel, TorqueMap
 from aac_ros.core.policy import Policy, PolicyTracker
-from aac_ros.core.riccati import ReachWeights, hold_gains, reach_problem, solve
+from aac_ros.core.aac_problem import ReachWeights, reach_problem
+from aac_ros.core.hold import hold_gains
+from aac_ros.core.riccati import solve
 from aac_ros.core.safety import PolicyRejected, SafeController, SafetyLimits, StateGate
 from aac_ros.core.simulate import Simulator
 

@@ -652,18 +652,20 @@ def _random_goal(model, rng: np.random.Generator, flight: float) -> list[float]:
 def core_tick_timing(n_ticks: int = 2000, seed: int = 0) -> dict[str, float]:
     """Time ``PolicyTracker.acceleration`` + ``TorqueMap`` per tick on the 7-DOF arm (s)."""
     from aac_ros.core import riccati as R
+    from aac_ros.core.aac_problem import reach_problem
+    from aac_ros.core.hold import hold_gains
     from aac_ros.core.model import ArmModel, TorqueMap
     from aac_ros.core.policy import Policy, PolicyTracker
 
     model = ArmModel.default()
     rng = np.random.default_rng(seed)
     target = np.asarray(_random_goal(model, rng, 1.0))
-    problem = R.reach_problem(target[None], [1.0], dt=1e-3, window=0.3)
+    problem = reach_problem(target[None], [1.0], dt=1e-3, window=0.3)
     sol = R.solve(problem)
     T = sol.steps
     xi = np.repeat(target[None], T, axis=0)
     pol = Policy.from_solution(sol, xi, target, plan_id=1, start_ns=0)
-    tracker = PolicyTracker(model.n, R.hold_gains(1e-3), dt=1e-3)
+    tracker = PolicyTracker(model.n, hold_gains(1e-3), dt=1e-3)
     tracker.set_policy(pol)
     tmap = TorqueMap(model)
     q = np.clip(np.zeros(model.n), model.position_lower, model.position_upper)

@@ -12,7 +12,7 @@ slower. Numba compilation (or cache load) is timed separately as ``warmup_s``.
 
 Baseline (``baseline_median_s``): :func:`dense_sweep`, the plain way to write the sweep in
 numpy — full matrix products with the ZOH matrices, ``np.linalg.solve`` per step, no noise
-terms (the cases have none). It is leaner than ``riccati.solve_dense`` (the tests' reference,
+terms (the cases have none). It is leaner than ``dense.solve_dense`` (the tests' reference,
 which carries every noise term and SciPy's checked Cholesky), so the speed-ups are not inflated
 by a slow reference. Each case also checks that the fast solve's gains equal the baseline's
 (``baseline_max_rel_diff``).
@@ -27,13 +27,15 @@ import numpy as np
 from threadpoolctl import threadpool_info, threadpool_limits
 
 from aac_ros.bench.common import machine, progress, time_runs, versions, write_json
+from aac_ros.core import aac_problem
 from aac_ros.core import riccati as R
+from aac_ros.core.sweep_kernels import warm_up
 
 TARGETS_S = {"7dof_separable": 0.2e-3, "7dof_coupled": 2e-3, "30dof_coupled": 40e-3,
              "retarget": 0.2e-3}
 
 
-def dense_sweep(pr: R.AACProblem) -> tuple[np.ndarray, np.ndarray]:
+def dense_sweep(pr: aac_problem.AACProblem) -> tuple[np.ndarray, np.ndarray]:
     """The AAC sweep written plainly in numpy (no noise terms): ``(w1, w2)``.
 
     Per step, with ``P̃ = γ P_{k+1}``, ``s̃ = γ s_{k+1}``, ``d = D k``: ``Quu = h q + B'P̃B``,
@@ -41,7 +43,7 @@ def dense_sweep(pr: R.AACProblem) -> tuple[np.ndarray, np.ndarray]:
     ``P_k = h p + A'P̃A − Qux'K`` (symmetrised), ``s_k = h p y + A'(s̃ − P̃d) − Qux' kff``.
     """
     T, n, h = pr.steps, pr.n, pr.dt
-    gamma = R.discount_factor(h, pr.discount)
+    gamma = aac_problem.discount_factor(h, pr.discount)
     w1 = np.empty((T, n))
     w2 = np.empty((T, n, 3 * n))
     P = h * pr.p[T]
@@ -50,7 +52,7 @@ def dense_sweep(pr: R.AACProblem) -> tuple[np.ndarray, np.ndarray]:
     for t in range(T - 1, -1, -1):
         sigma = float(pr.gate[t])
         if sigma not in zoh:
-            zoh[sigma] = R.zoh(h, n, sigma)
+            zoh[sigma] = aac_problem.zoh(h, n, sigma)
         A, B, D = zoh[sigma]
         Pt, st = gamma * P, gamma * s
         z = st - Pt @ (D @ pr.k[t])
@@ -67,13 +69,15 @@ def dense_sweep(pr: R.AACProblem) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _coupled_case(n: int, rng: np.random.Generator, dt: float, flight: float,
-                  window: float) -> R.AACProblem:
-    pr = R.reach_problem(rng.uniform(-1, 1, (1, n)), [flight], dt=dt, window=window).to_coupled()
+                  window: float) -> aac_problem.AACProblem:
+    pr = aac_problem.reach_problem(rng.uniform(-1, 1, (1, n)), [flight], dt=dt,
+                                   window=window).to_coupled()
     X = rng.standard_normal((3 * n, 3 * n))
     S = X @ X.T / (3 * n) + np.eye(3 * n)
     S *= 2e5 / np.abs(S).max()
     pr.p[pr.p.any(axis=(1, 2))] = S
-    return R.AACProblem(pr.dt, pr.p, pr.q, pr.y, pr.omega, pr.k, pr.gate)  # validates the new p
+    # validates the new p
+    return aac_problem.AACProblem(pr.dt, pr.p, pr.q, pr.y, pr.omega, pr.k, pr.gate)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -91,12 +95,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     cases = []
     with threadpool_limits(limits=1):
         t0 = time.perf_counter()
-        R.warm_up()
+        warm_up()
         warmup_s = time.perf_counter() - t0
         progress(f"bench plan: numba warm-up {warmup_s:.3f} s")
-        sep = R.reach_problem(rng.uniform(-1, 1, (1, 7)), [flight], dt=dt, window=window)
+        sep = aac_problem.reach_problem(rng.uniform(-1, 1, (1, 7)), [flight], dt=dt, window=window)
         sep_sol = R.solve(sep)
-        new = R.reach_problem(rng.uniform(-1, 1, (1, 7)), [flight], dt=dt, window=window)
+        new = aac_problem.reach_problem(rng.uniform(-1, 1, (1, 7)), [flight], dt=dt, window=window)
         specs = [
             ("7dof_separable", 7, False, lambda: R.solve(sep), sep.to_coupled()),
             ("7dof_coupled", 7, True, None, _coupled_case(7, rng, dt, flight, window)),

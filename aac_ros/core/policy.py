@@ -141,7 +141,8 @@ class Policy:
         return self.steps * self.dt
 
     def step_index(self, t_ns: int) -> int:
-        """Step k with ``t_k = start + k·dt`` nearest to ROS time ``t_ns`` (ns); may be < 0 or ≥ T."""
+        """Step k with ``t_k = start + k·dt`` nearest to ROS time ``t_ns`` (ns); may be < 0 or
+        ≥ T."""
         return int(round((t_ns - self.start_ns) * 1e-9 / self.dt))
 
     def tail(self, step: int, plan_id: Optional[int] = None) -> "Policy":
@@ -161,10 +162,10 @@ class Policy:
     @classmethod
     def from_solution(cls, solution, xi: np.ndarray, final_target: np.ndarray, plan_id: int,
                       start_ns: int) -> "Policy":
-        """Wrap an :class:`~aac_ros.core.riccati.AACSolution`.
+        """Wrap an :class:`~aac_ros.core.solution.AACSolution`.
 
         ``xi`` are the target angles in force per step, (T, n) or (T+1, n): for a
-        :func:`~aac_ros.core.riccati.reach_problem` they are ``problem.y[:, :, 0]``.
+        :func:`~aac_ros.core.aac_problem.reach_problem` they are ``problem.y[:, :, 0]``.
         """
         T = solution.steps
         return cls(int(plan_id), int(start_ns // 1_000_000_000), int(start_ns % 1_000_000_000),
@@ -340,7 +341,7 @@ class PolicyTracker:
     * tracking (``0 ≤ k < T``): ``u = w1_k + w2_k x``; then the integral state advances exactly
       as the planner's ZOH model does: ``θ̄ ← θ̄ + σ_k (h(θ − ξ_k) + h²/2 θ̇ + h³/6 u)``;
     * holding (no plan, before a plan's start, after its end): ``u_j = −K·[θ_j − ξ_j, θ̄_j, θ̇_j]``
-      with the steady-state gains ``K`` of :func:`~aac_ros.core.riccati.hold_gains`; the hold
+      with the steady-state gains ``K`` of :func:`~aac_ros.core.hold.hold_gains`; the hold
       integral restarts at 0 whenever the held target changes and is clamped to
       ``±hold_integral_limit`` (anti-windup). ξ is the posture of the first state after a new
       plan arrived (until that plan starts), the plan's final target after it ended, and the

@@ -420,16 +420,18 @@ def _aac_policy(model: Any, move: Move, s: Settings, q_scale: float) -> tuple[An
     """Solve the paper's reach problem for a move; returns ``(Policy, hold_K)``."""
     from aac_ros.core import policy as pol
     from aac_ros.core import riccati
+    from aac_ros.core.aac_problem import ReachWeights, reach_problem
+    from aac_ros.core.hold import hold_gains
 
     a = s.aac
-    weights = riccati.ReachWeights(p_angle=a["p_angle"], p_integral=a["p_integral"],
-                                   p_velocity=a["p_velocity"], q=a["q"] * q_scale)
-    problem = riccati.reach_problem(move.q_end[None, :], [move.flight], dt=s.dt, window=s.window,
-                                    weights=weights)
+    weights = ReachWeights(p_angle=a["p_angle"], p_integral=a["p_integral"],
+                           p_velocity=a["p_velocity"], q=a["q"] * q_scale)
+    problem = reach_problem(move.q_end[None, :], [move.flight], dt=s.dt, window=s.window,
+                            weights=weights)
     solution = riccati.solve(problem)
     policy = pol.Policy.from_solution(solution, problem.y[:, :, 0], move.q_end, plan_id=1,
                                       start_ns=0)
-    hold_K = riccati.hold_gains(s.dt, weights)
+    hold_K = hold_gains(s.dt, weights)
     return policy, hold_K
 
 

@@ -15,7 +15,7 @@ Per joint state (``/joint_states``, stamped t):
    (:class:`aac_ros.core.policy.PolicyTracker`; θ̄ is advanced exactly as the planner's ZOH
    model). A plan whose start has passed is entered at step k. Before a plan starts, after it
    ends, and with no plan at all the tracker *holds*: ``u_j = −K·[θ_j − ξ_j, θ̄_j, θ̇_j]`` with
-   the steady-state regulator (:func:`aac_ros.core.riccati.hold_gains`); ξ is the posture
+   the steady-state regulator (:func:`aac_ros.core.hold.hold_gains`); ξ is the posture
    when the new plan arrived (until it starts), the plan's final target (after it), or the
    first posture received (no plan ever, or after a fault).
 2. ``τ = clip(rnea(θ, θ̇, u), ±effort_scale·τ_max)`` — feedback linearisation, the paper's
@@ -175,7 +175,8 @@ class Controller(Node):
         from aac_ros.core import tick
         from aac_ros.core.model import TorqueMap
         from aac_ros.core.policy import PolicyTracker
-        from aac_ros.core.riccati import ReachWeights, hold_gains
+        from aac_ros.core.aac_problem import ReachWeights
+        from aac_ros.core.hold import hold_gains
         from aac_ros.core.safety import SafeController, SafetyLimits
 
         t_warm = time.perf_counter()

@@ -17,7 +17,7 @@ For each goal:
    planner's clock, else ``clock_mismatch`` — sim time against wall time, see
    ``use_sim_time``); times are rounded to the step ``dt``;
 2. solve the paper's reach problem backwards in time
-   (:func:`aac_ros.core.riccati.reach_problem` + :func:`~aac_ros.core.riccati.solve`): minimise
+   (:func:`aac_ros.core.aac_problem.reach_problem` + :func:`~aac_ros.core.riccati.solve`): minimise
    ``E Σ_k γ^k h [(x_k − y_k)' p_k (x_k − y_k) + u_k' q u_k]`` with
    ``x = [θ, θ̄, θ̇]``, ``p = diag(p_angle, p_integral, p_velocity)`` inside the task windows
    ``[t_i, t_i + task_window]`` and 0 in flight, ``q`` on accelerations, ``γ = exp(−h/λ)``;
@@ -33,7 +33,7 @@ For each goal:
 
 Start-up: the node does not wait for numba. Its kernels (the separable sweep and the expected
 trajectory; 30–100 s to compile on a fresh install, a few seconds to load from the cache) are
-compiled in a background thread (:class:`aac_ros.core.riccati.BackgroundWarmUp`, logged
+compiled in a background thread (:class:`aac_ros.core.sweep_kernels.BackgroundWarmUp`, logged
 "planning kernels compiling in the background (numpy sweep until ready)", then "planning
 kernels ready after X s"); until then goals are solved by the numpy version of the same sweep
 (``solve(..., fast=False)``: the same policy to rounding, slower). The acceptance carries
@@ -101,7 +101,7 @@ is not re-published.
 Parameters that can change at run time (``ros2 param set``; checked as at start-up, a bad
 value is refused with a reason; they apply from the next goal on): ``p_angle``,
 ``p_integral``, ``p_velocity``, ``q`` (validated together as
-:meth:`~aac_ros.core.riccati.ReachWeights.validate`), ``task_window``, ``noise_c``,
+:meth:`~aac_ros.core.aac_problem.ReachWeights.validate`), ``task_window``, ``noise_c``,
 ``discount``, ``max_horizon``, ``start_tolerance``, ``max_start_delay``, ``plan_decimation``,
 ``point_goal_duration``, ``delivery_timeout``, ``replan_rate`` (from the next timer tick).
 All others (``urdf_path``, ``dt``, the topics,
@@ -266,7 +266,8 @@ class Planner(Node):
                               "depend on the state: the commands stay the same)",
                               check=replan_range(self.dt), on_change=self._set_replan_rate)
 
-        from aac_ros.core.riccati import BackgroundWarmUp, ReachWeights
+        from aac_ros.core.aac_problem import ReachWeights
+        from aac_ros.core.sweep_kernels import BackgroundWarmUp
 
         self.weights = ReachWeights(p_angle=p_angle, p_integral=p_integral,
                                     p_velocity=p_velocity, q=q)
@@ -536,7 +537,8 @@ class Planner(Node):
     def _solve(self, goal: Goal, plan_id: int, start_ns: int):
         """``(solution, policy, policy message)`` of a validated goal from the current state."""
         from aac_ros.core.policy import Policy
-        from aac_ros.core.riccati import reach_problem, solve
+        from aac_ros.core.aac_problem import reach_problem
+        from aac_ros.core.riccati import solve
 
         problem = reach_problem(goal.targets, goal.times, dt=self.dt, window=self.window,
                                 weights=self.weights, noise_c=self.noise_c,
