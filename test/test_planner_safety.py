@@ -159,11 +159,11 @@ class FakeRobot:
         from rosgraph_msgs.msg import Clock
         from sensor_msgs.msg import JointState
 
-        from aac_ros.nodes.common import CLOCK_QOS, STATE_QOS
+        from aac_ros.nodes.common import STATE_PUB_QOS, STATE_QOS
 
         self._Clock, self._JointState = Clock, JointState
         self._state_pub = node.create_publisher(JointState, "/joint_states", STATE_QOS)
-        self._clock_pub = node.create_publisher(Clock, "/clock", CLOCK_QOS)
+        self._clock_pub = node.create_publisher(Clock, "/clock", STATE_PUB_QOS)
         self.lock = threading.Lock()
         self.q = np.array(target(0.5))
         self.v = np.zeros(len(NAMES))

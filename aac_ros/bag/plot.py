@@ -69,19 +69,14 @@ from typing import Any
 
 import numpy as np
 
+from aac_ros import topics
 from aac_ros.errors import UserError
 
 PROG = "aac-ros bag plot"
-TOPIC_TYPES = {
-    "/joint_states": "sensor_msgs/msg/JointState",
-    "/effort_controller/commands": "std_msgs/msg/Float64MultiArray",
-    "/aac/plan": "trajectory_msgs/msg/JointTrajectory",
-    "/aac/goal": "trajectory_msgs/msg/JointTrajectory",
-    "/aac/goal_point": "geometry_msgs/msg/PointStamped",
-    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-    "/robot_description": "std_msgs/msg/String",
-}
-ACK_NAME = "aac_ros/planner/goal"
+#: The topics a plot reads (their names without the stack's namespace) and their types.
+TOPIC_TYPES = {name: topics.BY_NAME[name].type for name in (
+    topics.JOINT_STATES, topics.COMMANDS, topics.PLAN, topics.GOAL, topics.GOAL_POINT,
+    topics.DIAGNOSTICS, topics.ROBOT_DESCRIPTION)}
 PLOTS = ("joints.png", "torques.png", "hand_path.png", "per_goal.png")
 CSV_COLUMNS = ("goal_id", "result", "reason", "plan_id", "start_s", "reach_s", "end_s",
                "preempted", "samples", "expected_samples", "end_error_mrad",
@@ -277,7 +272,7 @@ class RawRecording:
     namespace: str = ""
 
 
-def stack_namespace(topics: dict[str, Any], namespace: str | None, where: Path) -> str:
+def stack_namespace(bag_topics: dict[str, Any], namespace: str | None, where: Path) -> str:
     """The namespace of the stack in a bag: ``namespace`` normalised (``"arm2"`` →
     ``"/arm2"``), or, when None, ``""`` if the bag has ``/joint_states``, else the prefix of
     its only ``<ns>/joint_states`` (JointState).
@@ -288,13 +283,15 @@ def stack_namespace(topics: dict[str, Any], namespace: str | None, where: Path) 
         No joint states, or several namespaced ones and no ``namespace`` given.
     """
     if namespace is not None:
-        parts = [p for p in namespace.strip().split("/") if p]
-        return "/" + "/".join(parts) if parts else ""
-    js = TOPIC_TYPES["/joint_states"]
-    if "/joint_states" in topics:
+        try:
+            return topics.normalize_namespace(namespace)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+    js = TOPIC_TYPES[topics.JOINT_STATES]
+    if topics.JOINT_STATES in bag_topics:
         return ""
-    found = sorted(t[:-len("/joint_states")] for t, info in topics.items()
-                   if t.endswith("/joint_states") and info.type == js)
+    found = sorted(t[:-len(topics.JOINT_STATES)] for t, info in bag_topics.items()
+                   if t.endswith(topics.JOINT_STATES) and info.type == js)
     if len(found) == 1:
         return found[0]
     if found:
@@ -320,11 +317,11 @@ def read_raw(bag_dir: str | os.PathLike,
     bag = open_bag(bag_dir)
     deserialize = _deserializer()
     ns = stack_namespace(bag.topics, namespace, bag.path)
-    actual = {base: base if base == "/diagnostics" else ns + base for base in TOPIC_TYPES}
+    actual = {base: base if base == topics.DIAGNOSTICS else ns + base for base in TOPIC_TYPES}
     # a foreign type under one of these names is not ours to decode
     wanted = {actual[b]: ty for b, ty in TOPIC_TYPES.items()
               if actual[b] in bag.topics and bag.topics[actual[b]].type == ty}
-    if actual["/joint_states"] not in wanted:
+    if actual[topics.JOINT_STATES] not in wanted:
         raise UserError(f"{bag.path}: no {actual['/joint_states']} of type "
                         f"{TOPIC_TYPES['/joint_states']} in the bag: nothing to plot")
     base_of = {t: b for b, t in actual.items()}
@@ -339,8 +336,8 @@ def read_raw(bag_dir: str | os.PathLike,
         raw.counts[m.topic] = raw.counts.get(m.topic, 0) + 1
         if progress is not None and done % 1000 == 0:
             progress(f"reading {done}/{total} messages ({100 * done / total:.0f} %)")
-        state = parse_joint_state(m.data) if topic == "/joint_states" else None
-        if topic == "/effort_controller/commands":
+        state = parse_joint_state(m.data) if topic == topics.JOINT_STATES else None
+        if topic == topics.COMMANDS:
             cmd = parse_float64_array(m.data)
             if cmd is not None:
                 raw.cmds.append((cmd[0], m.log_time_ns, cmd[1]))
@@ -351,7 +348,7 @@ def read_raw(bag_dir: str | os.PathLike,
             except Exception as exc:  # noqa: BLE001 - rclpy raises assorted errors on bad CDR
                 raise UserError(f"{bag.mcap_path}: cannot decode a {m.topic} message at log "
                                 f"time {m.log_time_ns} ns ({type(exc).__name__})") from None
-            if topic == "/joint_states":
+            if topic == topics.JOINT_STATES:
                 state = (_stamp_ns(msg.header.stamp), tuple(msg.name),
                          np.asarray(msg.position, dtype=np.float64),
                          np.asarray(msg.effort, dtype=np.float64) if len(msg.effort) == len(
@@ -363,27 +360,27 @@ def read_raw(bag_dir: str | os.PathLike,
                 raw.bad_states += 1
                 continue
             raw.states.append((state[0], names, state[2], state[3]))
-        elif topic == "/effort_controller/commands":
+        elif topic == topics.COMMANDS:
             raw.cmds.append((int(msg.layout.data_offset), m.log_time_ns,
                              np.asarray(msg.data, dtype=np.float64)))
-        elif topic == "/aac/plan":
+        elif topic == topics.PLAN:
             raw.plans.append((msg.header.frame_id, _stamp_ns(msg.header.stamp),
                               np.array([_duration_s(p.time_from_start) for p in msg.points]),
                               list(msg.joint_names), [np.asarray(p.positions, dtype=np.float64)
                                                       for p in msg.points], m.log_time_ns))
-        elif topic == "/aac/goal":
+        elif topic == topics.GOAL:
             if msg.header.frame_id and msg.points:
                 raw.goals.append((msg.header.frame_id,
                                   np.array([_duration_s(p.time_from_start) for p in msg.points]),
                                   list(msg.joint_names),
                                   [np.asarray(p.positions, dtype=np.float64) for p in msg.points],
                                   m.log_time_ns))
-        elif topic == "/aac/goal_point":
+        elif topic == topics.GOAL_POINT:
             raw.points.append((m.log_time_ns, np.array([msg.point.x, msg.point.y, msg.point.z]),
                                msg.header.frame_id))
-        elif topic == "/diagnostics":
+        elif topic == topics.DIAGNOSTICS:
             for st in msg.status:
-                if st.name != ACK_NAME:
+                if st.name != topics.GOAL_ACK:
                     continue
                 values = {kv.key: kv.value for kv in st.values}
                 gid = values.get("goal_id", "")
@@ -394,7 +391,7 @@ def read_raw(bag_dir: str | os.PathLike,
                 if gid not in raw.acks:
                     raw.ack_order.append(gid)
                 raw.acks[gid] = values
-        elif topic == "/robot_description":
+        elif topic == topics.ROBOT_DESCRIPTION:
             raw.urdf_text = str(msg.data)
     if not raw.states:
         raise UserError(f"{bag.path}: no usable /joint_states message in the bag: nothing to "
@@ -697,7 +694,7 @@ def summarise(rec: Recording, model, source: str, rows: list[dict[str, Any]],
         "joint_states_skipped": rec.skipped_states,
         "commands": int(len(rec.cmd_stamps)),
         "plans": len(rec.plans),
-        "torque_source": "/joint_states effort" if use_effort else "/effort_controller/commands",
+        "torque_source": "/joint_states effort" if use_effort else topics.COMMANDS,
         "energy_total": metrics.energy(tau, dt) if len(tau) else float("nan"),
         "peak_abs_torque": peak.tolist(),
         "peak_torque_ratio": (peak / limit).tolist(),

@@ -18,6 +18,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from aac_ros import topics
 from aac_ros.nodes.common import (STATE_PUB_QOS, STATE_QOS, declare_cpu_affinity,
                                   declare_realtime_priority, run_node, stamp_key)
 
@@ -31,10 +32,10 @@ class Relay(Node):
         super().__init__("relay")
         declare_realtime_priority(self)
         declare_cpu_affinity(self)
-        self._pub = self.create_publisher(Float64MultiArray, "/effort_controller/commands",
+        self._pub = self.create_publisher(Float64MultiArray, topics.COMMANDS,
                                           STATE_PUB_QOS)
         self._msg = Float64MultiArray()
-        self.create_subscription(JointState, "/joint_states", self._on_state, STATE_QOS)
+        self.create_subscription(JointState, topics.JOINT_STATES, self._on_state, STATE_QOS)
 
     def _on_state(self, msg: JointState) -> None:
         out = self._msg

@@ -32,53 +32,31 @@ from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 
+from aac_ros import topics
 from aac_ros.errors import UserError
 
 # --------------------------------------------------------------------------------------------
 # QoS profiles
 # --------------------------------------------------------------------------------------------
 
-#: /joint_states and /effort_controller/commands: reliable (lockstep must not lose a tick),
-#: keep-last 10, volatile.
-STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                       reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
-#: Publishers of /joint_states and /effort_controller/commands: a deep writer history, so that
-#: DDS can still re-send to a slow reader (recorder, monitors) what it missed under load; the
-#: control path itself has at most one message in flight in lockstep.
-STATE_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                           reliability=ReliabilityPolicy.RELIABLE,
-                           durability=DurabilityPolicy.VOLATILE)
-#: /aac/policy: one message per plan; transient-local so a late controller gets the active plan.
-LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
-#: /aac/goal, /aac/goal_point: reliable, volatile (a stale goal must not be replayed to a
-#: restarted planner), deep (1000) on both sides: under a flood of goals every one must reach
-#: the planner, which answers each (accepted, rejected or superseded), none dropped unanswered.
-GOAL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
-#: /diagnostics: as ros2 diagnostics (reliable, volatile), a little deeper for bursts of acks.
-DIAG_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
-#: /clock: rclpy's TimeSource subscribes best-effort depth 1; a reliable writer matches it.
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                       reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
+def qos_profile(qos: topics.QoS) -> QoSProfile:
+    """rclpy's profile of a contract QoS (:mod:`aac_ros.topics`): keep last ``depth``."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=qos.depth,
+                      reliability=(ReliabilityPolicy.RELIABLE if qos.reliable
+                                   else ReliabilityPolicy.BEST_EFFORT),
+                      durability=(DurabilityPolicy.TRANSIENT_LOCAL if qos.transient_local
+                                  else DurabilityPolicy.VOLATILE))
 
-#: /robot_description: latched, as robot_state_publisher offers it.
-DESCRIPTION_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                             reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
-#: The recorder's progress (``rosgraph_msgs/Clock``): the stamp up to which it has written
-#: ``/clock`` and ``/joint_states``. A lockstep ``sim_arm`` steps at most
-#: ``lockstep_recorder_window`` steps ahead of it (back-pressure: nothing is lost).
-RECORDER_PROGRESS_TOPIC = "/aac/recorder/progress"
-PROGRESS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                          reliability=ReliabilityPolicy.RELIABLE,
-                          durability=DurabilityPolicy.VOLATILE)
+
+#: The contract's QoS (:mod:`aac_ros.topics`, where each is explained) as rclpy profiles.
+STATE_QOS = qos_profile(topics.STATE_QOS)
+STATE_PUB_QOS = qos_profile(topics.STATE_PUB_QOS)
+LATCHED_QOS = qos_profile(topics.LATCHED_QOS)
+GOAL_QOS = qos_profile(topics.GOAL_QOS)
+DIAG_QOS = qos_profile(topics.DIAG_QOS)
+DESCRIPTION_QOS = qos_profile(topics.DESCRIPTION_QOS)
+PROGRESS_QOS = qos_profile(topics.PROGRESS_QOS)
+MARKER_QOS = qos_profile(topics.MARKER_QOS)
 
 OK, WARN, ERROR, STALE = (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR,
                           DiagnosticStatus.STALE)
@@ -155,11 +133,6 @@ def load_model(path: str = "", locked_joints: Sequence[str] = (), *,
             os.unlink(tmp.name)
 
 
-#: The robot's URDF as ``robot_state_publisher`` offers it: ``std_msgs/String``, reliable,
-#: transient local (a late subscriber gets it).
-ROBOT_DESCRIPTION_TOPIC = "/robot_description"
-
-
 def declare_model(node: Node, *, read_description: bool = True):
     """Declare ``urdf_path`` and ``locked_joints`` and load the model they name.
 
@@ -176,7 +149,7 @@ def declare_model(node: Node, *, read_description: bool = True):
     if not urdf and read_description:
         text = _robot_description(node)
     model = load_model(urdf, locked, text=text)
-    source = ROBOT_DESCRIPTION_TOPIC if text is not None else (urdf or "human arm (package)")
+    source = topics.ROBOT_DESCRIPTION if text is not None else (urdf or "human arm (package)")
     return model, source
 
 
@@ -186,7 +159,7 @@ def _robot_description(node: Node, wait_s: float | None = None) -> str | None:
     from std_msgs.msg import String
     from rclpy.wait_for_message import wait_for_message
 
-    name = node.resolve_topic_name(ROBOT_DESCRIPTION_TOPIC)
+    name = node.resolve_topic_name(topics.ROBOT_DESCRIPTION)
     if not _publisher_found(node, name, DISCOVERY_WAIT_S if wait_s is None else wait_s):
         return None
     ok, msg = wait_for_message(String, node, name, qos_profile=DESCRIPTION_QOS,
@@ -712,9 +685,9 @@ class OnDemandSimTime:
 
         node.destroy_subscription(sub)
         self._source._clock_sub = None
-        self._reader = LatestMessage(node, ClockMsg, "/clock", QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=1,
-            reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE))
+        # best effort, depth 1: as rclpy's TimeSource subscribes
+        self._reader = LatestMessage(node, ClockMsg, topics.CLOCK,
+                                     qos_profile(topics.QoS(1, reliable=False)))
 
     def update(self) -> None:
         """Set the node's ROS clock to the newest ``/clock`` received (if any)."""
@@ -788,7 +761,7 @@ class ClockCheck:
         self._steady = steady_clock()
         self._start_ns = self._steady.now().nanoseconds
         self.warned: dict[str, str] = {}  # reason -> text, once each
-        self._clock_topic = node.resolve_topic_name("/clock")  # as remapped (a namespace)
+        self._clock_topic = node.resolve_topic_name(topics.CLOCK)  # as remapped (a namespace)
         self._clock_seen = False  # a /clock publisher that stops later is a stopped sim
         self._timer = node.create_timer(period, quiet_on_shutdown(node, self.check),
                                         clock=self._steady)

@@ -73,6 +73,7 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
+from aac_ros import topics
 from aac_ros.cdr import Float64ArrayEncoder, JointStateDecoder
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import (ERROR, LATCHED_QOS, OK, STATE_PUB_QOS, STATE_QOS, WARN,
@@ -162,11 +163,11 @@ class Controller(Node):
                                            "policy's feed-forward |w1|, rad/s^2",
                                            check=positive),
         )
-        state_topic = declare(self, "joint_states_topic", "/joint_states", "subscribed state",
+        state_topic = declare(self, "joint_states_topic", topics.JOINT_STATES, "subscribed state",
                               check=topic_name)
-        cmd_topic = declare(self, "command_topic", "/effort_controller/commands",
+        cmd_topic = declare(self, "command_topic", topics.COMMANDS,
                             "published torques", check=topic_name)
-        policy_topic = declare(self, "policy_topic", "/aac/policy", "subscribed AAC policy "
+        policy_topic = declare(self, "policy_topic", topics.POLICY, "subscribed AAC policy "
                                "(transient local)", check=topic_name)
         diag_rate = declare(self, "diagnostics_rate", 1.0, "diagnostics rate, Hz", check=positive)
         self.realtime_priority = declare_realtime_priority(self)
@@ -247,7 +248,7 @@ class Controller(Node):
         self._cmd_pub = self.create_publisher(Float64MultiArray, cmd_topic, STATE_PUB_QOS)
         self.create_subscription(Float64MultiArray, policy_topic, self._on_policy, LATCHED_QOS)
         self.create_subscription(JointState, state_topic, self._on_state, STATE_QOS, raw=True)
-        self.diag = Diagnostics(self, "aac_ros/controller")
+        self.diag = Diagnostics(self, topics.DIAG_CONTROLLER)
         # the clock only stamps diagnostics: no callback per /clock message (sim time)
         self._sim_time = OnDemandSimTime(self)
         self._clock_check = ClockCheck(self, self.diag)  # /clock vs use_sim_time: warn once

@@ -62,12 +62,12 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rcl_interfaces.msg import ParameterDescriptor
 
+from aac_ros import topics
 from aac_ros.bag import schema
 from aac_ros.bag.writer import LOST_KEY, LOST_TOTAL_KEY, BagWriter, header_stamp_ns
 from aac_ros.errors import UserError
-from aac_ros.nodes.common import (CLOCK_QOS, DIAG_QOS, GOAL_QOS, LATCHED_QOS, PROGRESS_QOS,
-                                  RECORDER_PROGRESS_TOPIC, STATE_PUB_QOS,
-                                  declare_realtime_priority, run_node)
+from aac_ros.nodes.common import (DIAG_QOS, PROGRESS_QOS, declare_realtime_priority,
+                                  qos_profile, run_node)
 from aac_ros.paths import config_path
 
 #: Subscription event callbacks (message lost, incompatible QoS). Off: with the
@@ -94,7 +94,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "poll_period": (0.5, "period in s (steady clock) of the graph poll for new topics"),
     "diagnostics_period": (1.0, "period in s (steady clock) of the counts on /diagnostics; "
                                 "0 = off"),
-    "diagnostics_topic": ("/diagnostics", "topic of the recorder's DiagnosticArray"),
+    "diagnostics_topic": (topics.DIAGNOSTICS, "topic of the recorder's DiagnosticArray"),
 }
 
 
@@ -143,24 +143,17 @@ def _compile(patterns: Sequence[str], what: str) -> list[re.Pattern[str]]:
     return out
 
 
-#: The topics of the stack (the nodes' default topic names): message type and the QoS the
-#: stack's publishers offer (aac_ros.nodes.common). The recorder subscribes to the selected
+#: The topics of the stack (:data:`aac_ros.topics.RECORDED`): message type and the QoS the
+#: stack's publishers offer. The recorder subscribes to the selected
 #: ones at start-up, as ``ros2 bag record --topics`` does, so that a message published once
 #: right after its publisher has matched the recorder (``send_goal``) is not missed.
 CONTRACT_TOPICS: dict[str, tuple[str, QoSProfile]] = {
-    "/joint_states": ("sensor_msgs/msg/JointState", STATE_PUB_QOS),
-    "/effort_controller/commands": ("std_msgs/msg/Float64MultiArray", STATE_PUB_QOS),
-    "/clock": ("rosgraph_msgs/msg/Clock", CLOCK_QOS),
-    "/aac/goal": ("trajectory_msgs/msg/JointTrajectory", GOAL_QOS),
-    "/aac/goal_point": ("geometry_msgs/msg/PointStamped", GOAL_QOS),
-    "/aac/policy": ("std_msgs/msg/Float64MultiArray", LATCHED_QOS),
-    "/aac/plan": ("trajectory_msgs/msg/JointTrajectory", LATCHED_QOS),
-    "/diagnostics": ("diagnostic_msgs/msg/DiagnosticArray", DIAG_QOS),
-}
+    name: (topics.BY_NAME[name].type, qos_profile(topics.BY_NAME[name].qos))
+    for name in topics.RECORDED}
 #: The lockstep topics whose written stamps make the recorder's progress
-#: (:data:`~aac_ros.nodes.common.RECORDER_PROGRESS_TOPIC`): the newest stamp written on each,
+#: (:data:`~aac_ros.topics.RECORDER_PROGRESS`): the newest stamp written on each,
 #: the smaller of the two, is published every :data:`PROGRESS_EVERY` messages and on a timer.
-LOCKSTEP_TOPICS = ("/clock", "/joint_states")
+LOCKSTEP_TOPICS = (topics.CLOCK, topics.JOINT_STATES)
 PROGRESS_EVERY = 16
 PROGRESS_PERIOD_S = 0.02
 #: Longest time (s) an old subscription is kept next to its QoS-adapted replacement.
@@ -357,7 +350,7 @@ class Recorder(Node):
         self._contract_qos = {self.resolve_topic_name(t): qos
                               for t, (_, qos) in CONTRACT_TOPICS.items()}
         self._lockstep_names = {self.resolve_topic_name(t) for t in LOCKSTEP_TOPICS}
-        self._progress_name = self.resolve_topic_name(RECORDER_PROGRESS_TOPIC)
+        self._progress_name = self.resolve_topic_name(topics.RECORDER_PROGRESS)
         self.get_logger().info(f"recording to {self.writer.path}")
         try:
             for contract_name, (type_name, offered) in CONTRACT_TOPICS.items():
@@ -376,7 +369,7 @@ class Recorder(Node):
                 from aac_ros.cdr import ClockEncoder
 
                 self._progress_enc = ClockEncoder()
-                self._progress_pub = self.create_publisher(ClockMsg, RECORDER_PROGRESS_TOPIC,
+                self._progress_pub = self.create_publisher(ClockMsg, topics.RECORDER_PROGRESS,
                                                            PROGRESS_QOS)
                 self._progress_timer = self.create_timer(PROGRESS_PERIOD_S,
                                                          self.publish_progress,

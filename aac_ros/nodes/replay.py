@@ -49,6 +49,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from aac_ros import topics
 from aac_ros.bag import schema
 from aac_ros.bag.reader import Bag, iter_bag, open_bag
 from aac_ros.errors import UserError
@@ -64,7 +65,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
                      "empty = all"),
     "exclude": ([""], "topics not to replay: names or regular expressions (full match)"),
     "publish_clock": (False, "publish rosgraph_msgs/Clock with the recorded log time"),
-    "clock_topic": ("/clock", "topic of the published clock"),
+    "clock_topic": (topics.CLOCK, "topic of the published clock"),
     "clock_frequency": (100.0, "maximum clock messages per second of bag time "
                                "(0 = before every message)"),
     "loop": (False, "replay the bag again and again until SIGINT"),

@@ -33,11 +33,11 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from aac_ros import topics
 from aac_ros.core.goal import GoalSpec, parse_goal_file, parse_goals
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import DIAG_QOS, GOAL_QOS, STATE_QOS, set_stamp_ns, stamp_to_ns
 
-ACK_NAME = "aac_ros/planner/goal"
 #: Longest wait (s) for a goal publisher to match every subscription seen on the graph.
 MATCH_TIMEOUT = 5.0
 #: How long (s) the graph's subscription count and the matched count must be steady first.
@@ -86,10 +86,11 @@ class GoalClient:
         History depth of the joint-state subscription (deep, so that a monitor loses none).
     """
 
-    def __init__(self, node: Node, goal_topic: str = "/aac/goal",
-                 policy_topic: str = "/aac/policy", goal_point_topic: str = "/aac/goal_point",
-                 state_topic: str = "/joint_states", diagnostics_topic: str = "/diagnostics",
-                 on_state=None, state_depth: int = 2000) -> None:
+    def __init__(self, node: Node, goal_topic: str = topics.GOAL,
+                 policy_topic: str = topics.POLICY, goal_point_topic: str = topics.GOAL_POINT,
+                 state_topic: str = topics.JOINT_STATES,
+                 diagnostics_topic: str = topics.DIAGNOSTICS, on_state=None,
+                 state_depth: int = 2000) -> None:
         self.node = node
         self._executor = SingleThreadedExecutor(context=node.context)
         self._executor.add_node(node)
@@ -113,7 +114,7 @@ class GoalClient:
         for st in msg.status:
             values = {kv.key: kv.value for kv in st.values}
             self.latest_status[st.name] = values
-            if st.name != ACK_NAME:
+            if st.name != topics.GOAL_ACK:
                 continue
             gid = values.get("goal_id", "")
             self._acks[gid] = Ack(gid, values.get("result") == "accepted", st.message, values)

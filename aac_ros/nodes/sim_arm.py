@@ -19,7 +19,7 @@ Modes (parameter ``mode``):
     ``republished``) — this is also how the loop starts once the controller has connected.
     **Back-pressure from the recorder:** while a recorder runs, the loop steps at most
     ``lockstep_recorder_window`` steps ahead of what it has written (its progress on
-    :data:`~aac_ros.nodes.common.RECORDER_PROGRESS_TOPIC`), so a slow recorder slows the loop
+    :data:`~aac_ros.topics.RECORDER_PROGRESS`), so a slow recorder slows the loop
     and its bag misses nothing. A recorder that has not advanced for
     ``lockstep_recorder_timeout`` is left behind with a warning (its bag then counts the
     loss) and waited for again once it has caught up.
@@ -74,9 +74,10 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from aac_ros import topics
 from aac_ros.cdr import ClockEncoder, Float64ArrayDecoder, JointStateEncoder
 from aac_ros.errors import UserError
-from aac_ros.nodes.common import (ERROR, OK, PROGRESS_QOS, RECORDER_PROGRESS_TOPIC, STATE_PUB_QOS,
+from aac_ros.nodes.common import (ERROR, OK, PROGRESS_QOS, STATE_PUB_QOS,
                                   STATE_QOS, WARN, Diagnostics, declare, declare_cpu_affinity,
                                   declare_realtime_priority, declare_model, non_negative, one_of,
                                   positive, quiet_on_shutdown, refuse_second_stack, run_node,
@@ -137,9 +138,9 @@ class SimArm(Node):
                                     "damping rate d in tau = g(q) - d*M(q)*v, 1/s",
                                     check=non_negative,
                                     on_change=set_attribute(self, "safe_damping"))
-        state_topic = declare(self, "joint_states_topic", "/joint_states", "published state",
+        state_topic = declare(self, "joint_states_topic", topics.JOINT_STATES, "published state",
                               check=topic_name)
-        cmd_topic = declare(self, "command_topic", "/effort_controller/commands",
+        cmd_topic = declare(self, "command_topic", topics.COMMANDS,
                             "subscribed torques (Float64MultiArray)", check=topic_name)
         diag_rate = declare(self, "diagnostics_rate", 1.0, "diagnostics rate, Hz", check=positive)
         self.realtime_priority = declare_realtime_priority(self)
@@ -183,7 +184,7 @@ class SimArm(Node):
         self._js = JointStateEncoder(js)
         self._clock_enc = ClockEncoder()  # (not _clock: rclpy.Node keeps its clock there)
         self._waiting_key = -1
-        # lockstep back-pressure from the recorder (RECORDER_PROGRESS_TOPIC)
+        # lockstep back-pressure from the recorder (topics.RECORDER_PROGRESS)
         self._window_ns = int(window) * int(round(self.dt * 1e9))
         self._recorded_ns = -1          # the recorder's progress, -1 = none heard
         self._recorder_hold_since = 0.0  # wall time the loop began to wait, 0 = not waiting
@@ -223,7 +224,7 @@ class SimArm(Node):
         self._cmd_sub = self.create_subscription(Float64MultiArray, cmd_topic,
                                                  quiet_on_shutdown(self, self._on_command),
                                                  STATE_QOS, raw=True)
-        self.diag = Diagnostics(self, "aac_ros/sim_arm")
+        self.diag = Diagnostics(self, topics.DIAG_SIM_ARM)
         self._steady = steady_clock()
         self._wall0 = time.perf_counter()
         self._ticks0 = 0
@@ -232,12 +233,12 @@ class SimArm(Node):
                 raise UserError(f"{self.NODE_NAME}: use_sim_time must be false: in lockstep "
                                 "this node is the /clock source")
             # deep writer history like /joint_states: a stalled recorder can still catch up
-            self._clock_pub = self.create_publisher(Clock, "/clock", STATE_PUB_QOS)
+            self._clock_pub = self.create_publisher(Clock, topics.CLOCK, STATE_PUB_QOS)
             self._timer = self.create_timer(self.lockstep_timeout,
                                             quiet_on_shutdown(self, self._lockstep_watchdog),
                                             clock=self._steady)
             if self._window_ns:
-                self.create_subscription(Clock, RECORDER_PROGRESS_TOPIC,
+                self.create_subscription(Clock, topics.RECORDER_PROGRESS,
                                          quiet_on_shutdown(self, self._on_recorder_progress),
                                          PROGRESS_QOS, raw=True)
                 self._hold_timer = self.create_timer(
@@ -308,11 +309,11 @@ class SimArm(Node):
 
         from std_msgs.msg import String
 
-        from aac_ros.nodes.common import DESCRIPTION_QOS, ROBOT_DESCRIPTION_TOPIC
+        from aac_ros.nodes.common import DESCRIPTION_QOS
         from aac_ros.paths import config_path
 
         path = self.get_parameter("urdf_path").value or str(config_path("human_arm.urdf"))
-        self._description_pub = self.create_publisher(String, ROBOT_DESCRIPTION_TOPIC,
+        self._description_pub = self.create_publisher(String, topics.ROBOT_DESCRIPTION,
                                                       DESCRIPTION_QOS)
         self._description_pub.publish(String(data=Path(path).read_text()))
 
@@ -432,7 +433,7 @@ class SimArm(Node):
         self._release_recorder_hold()
 
     def _progress_publishers(self) -> int:
-        return self.count_publishers(RECORDER_PROGRESS_TOPIC)
+        return self.count_publishers(topics.RECORDER_PROGRESS)
 
     def _apply_command(self, tau: np.ndarray) -> None:
         """Take a finite command: clipped to the effort limits into the held torque."""

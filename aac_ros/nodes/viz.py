@@ -43,19 +43,16 @@ from typing import Any
 import numpy as np
 from geometry_msgs.msg import Point, PointStamped
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
-from aac_ros.nodes.common import (GOAL_QOS, LATCHED_QOS, STATE_QOS, declare, declare_model,
-                                  positive, run_node, set_stamp_ns, stamp_to_ns, steady_clock,
-                                  topic_name, LatestMessage, non_negative)
+from aac_ros import topics
+from aac_ros.nodes.common import (GOAL_QOS, LATCHED_QOS, MARKER_QOS, STATE_QOS, LatestMessage,
+                                  declare, declare_model, non_negative, positive, run_node,
+                                  set_stamp_ns, stamp_to_ns, steady_clock, topic_name)
 
 NODE_NAME = "viz"
-MARKER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
-                        reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.VOLATILE)
 _KIND = {"box": Marker.CUBE, "cylinder": Marker.CYLINDER, "sphere": Marker.SPHERE}
 HAND_COLOR = (0.2, 0.2, 0.2, 1.0)
 TRAIL_COLOR = (1.0, 0.55, 0.0, 1.0)
@@ -75,20 +72,20 @@ class Viz(Node):
                                "stamps", check=non_negative)
         self.width = declare(self, "line_width", 0.006, "width of the plan and trail lines, m",
                              check=positive)
-        out_topic = declare(self, "markers_topic", "/aac/markers", "published MarkerArray",
+        out_topic = declare(self, "markers_topic", topics.MARKERS, "published MarkerArray",
                             check=topic_name)
-        state_topic = declare(self, "joint_states_topic", "/joint_states", "subscribed state",
+        state_topic = declare(self, "joint_states_topic", topics.JOINT_STATES, "subscribed state",
                               check=topic_name)
-        plan_topic = declare(self, "plan_topic", "/aac/plan", "subscribed expected trajectory "
+        plan_topic = declare(self, "plan_topic", topics.PLAN, "subscribed expected trajectory "
                              "(transient local)", check=topic_name)
-        goal_topic = declare(self, "goal_topic", "/aac/goal", "subscribed joint goals",
+        goal_topic = declare(self, "goal_topic", topics.GOAL, "subscribed joint goals",
                              check=topic_name)
-        point_topic = declare(self, "goal_point_topic", "/aac/goal_point",
+        point_topic = declare(self, "goal_point_topic", topics.GOAL_POINT,
                               "subscribed hand goals", check=topic_name)
-        plan_state_topic = declare(self, "plan_state_topic", "/aac/viz/plan_state",
+        plan_state_topic = declare(self, "plan_state_topic", topics.VIZ_PLAN_STATE,
                                    "published JointState: the plan at the state's stamp",
                                    check=topic_name)
-        limit_topic = declare(self, "effort_limit_topic", "/aac/viz/effort_limit",
+        limit_topic = declare(self, "effort_limit_topic", topics.VIZ_EFFORT_LIMIT,
                               "published JointState: the URDF effort limits", check=topic_name)
 
         from aac_ros.core.markers import ArmMarkers
