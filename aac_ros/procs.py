@@ -175,10 +175,14 @@ class NodeProcess:
                 self.out_path = self.err_path = self.log_dir / f"{self.label}.log"
                 self._files = [open(self.out_path, "wb")]
                 kw = {"stdout": self._files[0], "stderr": subprocess.STDOUT}
-        self.proc = subprocess.Popen(self.cmd, env=e, stdin=subprocess.DEVNULL,
-                                     start_new_session=True,
-                                     preexec_fn=functools.partial(_pdeathsig, os.getpid()),
-                                     **kw)
+        try:
+            self.proc = subprocess.Popen(self.cmd, env=e, stdin=subprocess.DEVNULL,
+                                         start_new_session=True,
+                                         preexec_fn=functools.partial(_pdeathsig, os.getpid()),
+                                         **kw)
+        except BaseException:
+            self._close_logs()
+            raise
         self.pid = self.proc.pid
 
     @property
