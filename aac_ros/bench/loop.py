@@ -7,9 +7,10 @@ Phases (progress on stderr, JSON on stdout and in ``--json FILE``):
    (``lockstep_baseline_normal_scheduling``, and phase 2 in that stack), then sim_arm and
    controller at that SCHED_FIFO priority pinned to one CPU each and the recorder 10 below
    (the top-level ``lockstep_*`` keys; ``lockstep_scheduling`` says what was applied).
-   ``lockstep_recorder_missing_states`` = ticks missing from the run's bag (``rosbags``). ``lockstep_steps_per_s`` = sim steps per wall-clock second, from the
-   ``ticks`` counter the sim reports on ``/diagnostics`` (difference of two reports
-   ``--lockstep-seconds`` apart; ``lockstep_realtime_factor`` = sim s per wall s).
+   ``lockstep_recorder_missing_states`` = ticks missing from the run's bag (``rosbags``).
+   ``lockstep_steps_per_s`` = sim steps per wall-clock second, from the ``ticks`` counter the
+   sim reports on ``/diagnostics`` (difference of two reports ``--lockstep-seconds`` apart;
+   ``lockstep_realtime_factor`` = sim s per wall s).
 2. **planner** — ``--goals`` valid goals, one at a time, into the running lockstep stack;
    ``plan_latency_*`` = wall time from the probe publishing the goal to the probe receiving
    its ``/aac/policy`` message (includes DDS transport of the goal and of the policy array);
@@ -67,13 +68,17 @@ is the same tick including the DDS publish of the command), otherwise the core
 
 Helpers shared with ``aac-ros bench soak`` and the stack-level tests (test/ros_harness.py):
 
-* :class:`NodeProcess` — one node in its own process (``python -m aac_ros.cli run EXE
-  --ros-args ...``), logs to files, stopped with SIGINT → SIGTERM → SIGKILL.
+* :class:`~aac_ros.procs.NodeProcess`, :class:`~aac_ros.procs.NodeGroup`,
+  :func:`~aac_ros.procs.stop_all` (re-exported from :mod:`aac_ros.procs`, the package's one
+  process supervisor) — each node in its own process (``python -m aac_ros.cli run EXE
+  --ros-args ...``), logs to files, parent-death signal set, stopped source first and the
+  recorder last, each with SIGINT → SIGTERM → SIGKILL.
 * :class:`Probe` — an rclpy node spinning in a background thread (own context) that records
   what the stack publishes (``/diagnostics``, ``/joint_states``, commands, policies, plans) and
   can publish goals. It measures wall time with ``time.perf_counter`` (it is a benchmark/test
   instrument, not a node of the product).
-* :func:`rss_kib` — resident set size of a process from ``/proc/<pid>/status`` (``VmRSS``).
+* :func:`~aac_ros.procs.rss_kib` — resident set size of a process from ``/proc/<pid>/status``
+  (``VmRSS``).
 
 Nothing here is on the product's 1 kHz path.
 """
@@ -81,165 +86,17 @@ from __future__ import annotations
 
 import math
 import os
-import signal
-import subprocess
-import sys
 import tempfile
 import threading
 import time
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-
-def rss_kib(pid: int) -> int | None:
-    """``VmRSS`` of process ``pid`` in KiB (``None`` if the process is gone)."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    except (OSError, ValueError, IndexError):
-        return None
-    return None
-
-
-def _param_text(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float):
-        return repr(value)
-    if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(_param_text(v) if not isinstance(v, str) else f"'{v}'"
-                               for v in value) + "]"
-    return str(value)
-
-
-class NodeProcess:
-    """One aac_ros node in its own process.
-
-    Parameters
-    ----------
-    exe
-        Executable name (``sim_arm``, ``controller``, ...).
-    params
-        ``-p name:=value`` parameters.
-    log_dir
-        Directory for ``<label>.out`` / ``<label>.err``.
-    env
-        Environment (default: this process's).
-    ros_args
-        Extra arguments after ``--ros-args`` (e.g. ``["--params-file", f]``).
-    label
-        Name of the log files (default ``exe``).
-    module
-        Run ``python -m MODULE`` instead of ``python -m aac_ros.cli run EXE`` (the bench's
-        own nodes, e.g. ``aac_ros.bench.relay``).
-    """
-
-    def __init__(self, exe: str, params: Mapping[str, Any] | None = None, *,
-                 log_dir: str | os.PathLike | None = None, env: Mapping[str, str] | None = None,
-                 ros_args: Sequence[str] = (), label: str | None = None,
-                 python: str = sys.executable, args: Sequence[str] = (),
-                 module: str | None = None) -> None:
-        self.exe = exe
-        self.label = label or exe
-        self.log_dir = Path(log_dir or tempfile.mkdtemp(prefix="aac_ros_procs_"))
-        self.log_dir.mkdir(parents=True, exist_ok=True)
-        cmd = ([python, "-m", module, *args] if module
-               else [python, "-m", "aac_ros.cli", "run", exe, *args])
-        ros = list(ros_args)
-        for k, v in (params or {}).items():
-            ros += ["-p", f"{k}:={_param_text(v)}"]
-        if ros:
-            cmd += ["--ros-args", *ros]
-        self.cmd = cmd
-        self.out_path = self.log_dir / f"{self.label}.out"
-        self.err_path = self.log_dir / f"{self.label}.err"
-        e = dict(os.environ if env is None else env)
-        e.setdefault("PYTHONUNBUFFERED", "1")
-        self._out = open(self.out_path, "wb")
-        self._err = open(self.err_path, "wb")
-        self.proc = subprocess.Popen(cmd, stdout=self._out, stderr=self._err, env=e,
-                                     stdin=subprocess.DEVNULL, start_new_session=True)
-        self.pid = self.proc.pid
-
-    def alive(self) -> bool:
-        """Whether the process is still running."""
-        return self.proc.poll() is None
-
-    def send(self, sig: int) -> None:
-        """Send a signal to the node process (only if it is still running)."""
-        if self.alive():
-            os.kill(self.pid, sig)
-
-    def kill9(self) -> None:
-        """``kill -9`` and reap."""
-        self.send(signal.SIGKILL)
-        self.proc.wait(timeout=10)
-        self._close_logs()
-
-    def stop(self, sig: int = signal.SIGINT, timeout: float = 10.0) -> int:
-        """Stop with ``sig``, then SIGTERM, then SIGKILL; returns the exit code."""
-        for s, t in ((sig, timeout), (signal.SIGTERM, 3.0), (signal.SIGKILL, 5.0)):
-            if not self.alive():
-                break
-            try:
-                os.kill(self.pid, s)
-            except ProcessLookupError:
-                break
-            try:
-                self.proc.wait(timeout=t)
-            except subprocess.TimeoutExpired:
-                continue
-        rc = self.proc.wait(timeout=5)
-        self._close_logs()
-        return rc
-
-    def wait(self, timeout: float) -> int:
-        """Wait for the process to exit by itself; returns its exit code."""
-        rc = self.proc.wait(timeout=timeout)
-        self._close_logs()
-        return rc
-
-    def _close_logs(self) -> None:
-        for f in (self._out, self._err):
-            try:
-                f.close()
-            except OSError:
-                pass
-
-    def stderr(self) -> str:
-        """What the process wrote on stderr so far."""
-        try:
-            return self.err_path.read_text(errors="replace")
-        except OSError:
-            return ""
-
-    def stdout(self) -> str:
-        try:
-            return self.out_path.read_text(errors="replace")
-        except OSError:
-            return ""
-
-    def rss_kib(self) -> int | None:
-        return rss_kib(self.pid)
-
-
-def stop_all(procs: Iterable[NodeProcess | None]) -> None:
-    """Stop every process that is still running (SIGINT first), ignoring errors."""
-    for p in procs:
-        if p is None:
-            continue
-        try:
-            p.stop()
-        except Exception:  # noqa: BLE001 - cleanup must go on
-            try:
-                p.proc.kill()
-            except Exception:  # noqa: BLE001
-                pass
+from aac_ros.procs import NodeGroup, NodeProcess, rss_kib, stop_all  # noqa: F401 - re-exported
 
 
 @dataclass
@@ -759,19 +616,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         result.update(_planner_ready_phase(args, log_dir, env, model, cold=cache == "cold"))
 
     # ---- phase 1 + 2: lockstep -----------------------------------------------------------
-    progress(f"bench loop: lockstep stack (sim_arm + controller + recorder + planner), logs {log_dir}")
+    progress("bench loop: lockstep stack (sim_arm + controller + recorder + planner), "
+             f"logs {log_dir}")
     probe = Probe("aac_bench_probe", joint_states=False, commands=False, policies=True)
-    procs: list[NodeProcess] = []
+    procs = NodeGroup(log_dir=log_dir, env=env)
     try:
-        procs.append(NodeProcess("recorder", {"use_sim_time": True,
-                                              "bag_path": str(log_dir / "bag_lockstep")},
-                                 log_dir=log_dir, env=env, label="recorder.lockstep"))
-        procs.append(NodeProcess("sim_arm", {"mode": "lockstep"}, log_dir=log_dir, env=sim_env,
-                                 label="sim_arm.lockstep"))
-        procs.append(NodeProcess("controller", {"use_sim_time": True}, log_dir=log_dir,
-                                 env=env, label="controller.lockstep"))
-        procs.append(NodeProcess("planner", {"use_sim_time": True}, log_dir=log_dir,
-                                 env=env, label="planner.lockstep"))
+        procs.start("recorder", {"use_sim_time": True, "bag_path": str(log_dir / "bag_lockstep")},
+                    label="recorder.lockstep")
+        procs.start("sim_arm", {"mode": "lockstep"}, env=sim_env, label="sim_arm.lockstep")
+        procs.start("controller", {"use_sim_time": True}, label="controller.lockstep")
+        procs.start("planner", {"use_sim_time": True}, label="planner.lockstep")
         progress("bench loop: waiting for the lockstep loop to run")
         m = _measure_sim_rate(probe, 2.0, args.startup_timeout)  # warm-up
         progress(f"bench loop: warm-up {m['steps_per_s']:.0f} steps/s; measuring "
@@ -787,7 +641,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         # planner latency
         if not probe.wait_planner_ready(args.startup_timeout):
-            raise RuntimeError("the planner is not ready (no 'ready' status, no /aac/goal subscription)")
+            raise RuntimeError("the planner is not ready (no 'ready' status, no /aac/goal "
+                               "subscription)")
         lat, solve = [], []
         for i in range(args.goals):
             target = _random_goal(model, rng, args.flight)
@@ -816,10 +671,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         ctrl = probe.latest_status("controller") or ctrl
         result["controller_diagnostics_lockstep"] = ctrl.values if ctrl else None
     finally:
-        stop_all(reversed(procs))
+        procs.stop()
         probe.close()
-    rc = [p.proc.returncode for p in procs]
-    result["lockstep_exit_codes"] = dict(zip([p.label for p in procs], rc))
+    result["lockstep_exit_codes"] = {p.label: p.returncode for p in procs.values()}
     result["lockstep_recorder_missing_states"] = _bag_missing_ticks(log_dir / "bag_lockstep")
 
     # ---- phase 1b: lockstep again, tuned (SCHED_FIFO, pinned) ------------------------------
@@ -899,7 +753,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ct = core_tick_timing(seed=args.seed)
         result["controller_tick_median_s"] = ct["median_s"]
         result["controller_tick_p99_s"] = ct["p99_s"]
-        result["controller_tick_source"] = "in-process core timing (fallback): PolicyTracker.acceleration + TorqueMap"
+        result["controller_tick_source"] = ("in-process core timing (fallback): "
+                                            "PolicyTracker.acceleration + TorqueMap")
     result["machine"] = machine()
     result["versions"] = versions(("rosbags",))
     write_json(result, args.json)
@@ -924,20 +779,19 @@ def _planner_ready_phase(args: Any, log_dir: Path, env: Mapping[str, str], model
         penv["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(prefix="aac_ros_numba_cold_")
     progress(f"bench loop: planner start-up, {tag} numba cache")
     probe = Probe("aac_bench_ready_probe", joint_states=False, commands=False, policies=True)
-    procs: list[NodeProcess] = []
+    procs = NodeGroup(log_dir=log_dir, env=env)
     out: dict[str, Any] = {}
     try:
-        procs.append(NodeProcess("sim_arm", {"mode": "lockstep"}, log_dir=log_dir, env=env,
-                                 label=f"sim_arm.ready_{tag}"))
+        procs.start("sim_arm", {"mode": "lockstep"}, label=f"sim_arm.ready_{tag}")
         if not _wait_diag(probe, "sim_arm", args.startup_timeout):
             raise RuntimeError("sim_arm did not start")
         target = _random_goal(model, np.random.default_rng(args.seed), args.flight)
         t0 = time.perf_counter()
-        procs.append(NodeProcess("planner", {"use_sim_time": True}, log_dir=log_dir, env=penv,
-                                 label=f"planner.ready_{tag}"))
+        planner = procs.start("planner", {"use_sim_time": True}, env=penv,
+                              label=f"planner.ready_{tag}")
         i, got = 0, None
         end = t0 + args.startup_timeout
-        while got is None and time.perf_counter() < end and procs[-1].alive():
+        while got is None and time.perf_counter() < end and planner.alive():
             if probe.goal_pub.get_subscription_count() > 0:
                 probe.send_goal(model.joint_names, [target], [args.flight],
                                 goal_id=f"ready-{tag}-{i}")
@@ -953,13 +807,13 @@ def _planner_ready_phase(args: Any, log_dir: Path, env: Mapping[str, str], model
         out[f"planner_ready_{tag}_solver"] = ack.values.get("solver") if ack else None
         if cold and not args.no_compile_time:  # the kernels compile on in the background
             seen = probe.wait_for(lambda: re.search(r"planning kernels ready after ([0-9.]+) s",
-                                                    procs[-1].stderr()), args.startup_timeout)
+                                                    planner.stderr()), args.startup_timeout)
             out["planner_kernels_compile_cold_s"] = float(seen.group(1)) if seen else None
         progress(f"bench loop: planner ({tag} cache) planned its first goal "
                  f"{out[f'planner_ready_{tag}_s']:.2f} s after its start "
                  f"(solver {out[f'planner_ready_{tag}_solver']})")
     finally:
-        stop_all(reversed(procs))
+        procs.stop()
         probe.close()
         if cold:
             import shutil
@@ -978,14 +832,12 @@ def _replan_phase(args: Any, log_dir: Path, env: Mapping[str, str], model: Any,
     progress(f"bench loop: re-planning at {rate:g} Hz, {args.replan_goals} reaches of "
              f"{args.flight:g} s (real time: sim_arm + controller + planner)")
     probe = Probe("aac_bench_probe_replan", joint_states=False, commands=False, policies=False)
-    procs: list[NodeProcess] = []
+    procs = NodeGroup(log_dir=log_dir, env=env)
     try:
-        procs.append(NodeProcess("sim_arm", {"mode": "realtime"}, log_dir=log_dir, env=env,
-                                 label="sim_arm.replan"))
-        procs.append(NodeProcess("controller", {"use_sim_time": False}, log_dir=log_dir,
-                                 env=env, label="controller.replan"))
-        procs.append(NodeProcess("planner", {"use_sim_time": False, "replan_rate": rate},
-                                 log_dir=log_dir, env=env, label="planner.replan"))
+        procs.start("sim_arm", {"mode": "realtime"}, label="sim_arm.replan")
+        procs.start("controller", {"use_sim_time": False}, label="controller.replan")
+        procs.start("planner", {"use_sim_time": False, "replan_rate": rate},
+                    label="planner.replan")
         if not probe.wait_planner_ready(args.startup_timeout):
             raise RuntimeError("the re-planning phase's planner is not ready")
         first = _wait_diag(probe, "sim_arm", 10.0, since=time.perf_counter())
@@ -1004,11 +856,11 @@ def _replan_phase(args: Any, log_dir: Path, env: Mapping[str, str], model: Any,
                           pred=lambda st: st.name == "aac_ros/controller")
         last = _wait_diag(probe, "sim_arm", 10.0, since=t_end)
     finally:
-        stop_all(reversed(procs))
+        procs.stop()
         probe.close()
     if plan is None or ctrl is None:
         raise RuntimeError("the re-planning phase got no planner or controller diagnostics")
-    num = (lambda st, k: _status_number(st, k))
+    num = _status_number
     published = num(plan, "replans") or 0.0
     within = num(ctrl, "replans_within_10ms") or 0.0
     med, p99 = num(plan, "replan_latency_median_ms"), num(plan, "replan_latency_p99_ms")
@@ -1069,15 +921,16 @@ def _parse_affinity(text: str) -> tuple[int, int] | None:
     return sim, ctrl
 
 
-def _loop_node(loop: str, params: Mapping[str, Any], log_dir: Path, env: Mapping[str, str],
+def _loop_node(procs: NodeGroup, loop: str, params: Mapping[str, Any],
                label: str) -> NodeProcess:
-    """The node answering sim_arm: the controller, or the bench's rclpy relay
-    (:mod:`aac_ros.bench.relay`) with the same parameters."""
+    """Start the node answering sim_arm (in the controller's place of ``procs``): the
+    controller, or the bench's rclpy relay (:mod:`aac_ros.bench.relay`) with the same
+    parameters."""
     if loop == "relay":
-        return NodeProcess("relay", params, log_dir=log_dir, env=env,
+        return procs.start("controller", params, exe="relay",
                            label=label.replace("controller", "relay", 1),
                            module="aac_ros.bench.relay")
-    return NodeProcess("controller", params, log_dir=log_dir, env=env, label=label)
+    return procs.start("controller", params, label=label)
 
 
 def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
@@ -1099,14 +952,13 @@ def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
     progress(f"bench loop: real time 1 kHz for {args.realtime_seconds:g} s (sim_arm + "
              f"{loop}, {what})")
     probe = Probe("aac_bench_probe_rt", joint_states=False, commands=False, policies=False)
-    procs = []
+    procs = NodeGroup(log_dir=log_dir, env=env)
     tag = f"realtime.prio{priority}"
     try:
-        procs.append(NodeProcess("sim_arm", {"mode": "realtime", "realtime_priority": priority,
-                                             **sim_extra},
-                                 log_dir=log_dir, env=env, label=f"sim_arm.{tag}"))
-        procs.append(_loop_node(loop, {"use_sim_time": False, "realtime_priority": priority,
-                                       **ctrl_extra}, log_dir, env, f"controller.{tag}"))
+        procs.start("sim_arm", {"mode": "realtime", "realtime_priority": priority, **sim_extra},
+                    label=f"sim_arm.{tag}")
+        _loop_node(procs, loop, {"use_sim_time": False, "realtime_priority": priority,
+                                 **ctrl_extra}, f"controller.{tag}")
         first = _wait_diag(probe, "sim_arm", args.startup_timeout, since=time.perf_counter(),
                            pred=lambda st: _sim_ticks(st) > 0)
         if first is None:
@@ -1117,7 +969,7 @@ def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
                           since=first.wall + args.realtime_seconds)
         ctrl = probe.latest_status("controller")
     finally:
-        stop_all(reversed(procs))
+        procs.stop()
         probe.close()
     d = {k: (_status_number(last, k) or 0.0) - (_status_number(first, k) or 0.0)
          for k in ("ticks", "missing_commands", "late_commands", "overruns",
@@ -1143,8 +995,9 @@ def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
                                    "received (latency_median_us, latency_p99_us)",
         "controller_diagnostics_realtime": ctrl.values if ctrl else None,
     }
-    progress(f"bench loop: real time ({loop}, {what}) on-time {out['realtime_on_time_fraction']:.4f}, "
-             f"{out['realtime_tick_rate_hz']:.0f} ticks/s, latency median "
+    progress(f"bench loop: real time ({loop}, {what}) on-time "
+             f"{out['realtime_on_time_fraction']:.4f}, {out['realtime_tick_rate_hz']:.0f} "
+             "ticks/s, latency median "
              f"{out['realtime_latency_median_s'] * 1e3:.3f} ms")
     return out
 
@@ -1190,24 +1043,22 @@ def _lockstep_tuned_phase(args: Any, log_dir: Path, env: Mapping[str, str],
     tag = f"lockstep_{'tuned' if prio else 'normal'}{'_relay' if loop == 'relay' else ''}"
     bag = log_dir / f"bag_{tag}"
     probe = Probe(f"aac_bench_probe_{tag}", joint_states=False, commands=False, policies=False)
-    procs: list[NodeProcess] = []
+    procs = NodeGroup(log_dir=log_dir, env=env)
     try:
-        procs.append(NodeProcess("recorder", {"use_sim_time": True, "bag_path": str(bag),
-                                              "realtime_priority": rec_prio},
-                                 log_dir=log_dir, env=env, label=f"recorder.{tag}"))
-        procs.append(NodeProcess("sim_arm", {"mode": "lockstep", "realtime_priority": prio,
-                                             **({"cpu_affinity": [pin[0]]} if pin else {})},
-                                 log_dir=log_dir, env=env, label=f"sim_arm.{tag}"))
-        procs.append(_loop_node(loop, {"use_sim_time": True, "realtime_priority": prio,
-                                       **({"cpu_affinity": [pin[1]]} if pin else {})},
-                                log_dir, env, f"controller.{tag}"))
-        procs.append(NodeProcess("planner", {"use_sim_time": True}, log_dir=log_dir, env=env,
-                                 label=f"planner.{tag}"))
+        procs.start("recorder", {"use_sim_time": True, "bag_path": str(bag),
+                                 "realtime_priority": rec_prio}, label=f"recorder.{tag}")
+        procs.start("sim_arm", {"mode": "lockstep", "realtime_priority": prio,
+                                **({"cpu_affinity": [pin[0]]} if pin else {})},
+                    label=f"sim_arm.{tag}")
+        _loop_node(procs, loop, {"use_sim_time": True, "realtime_priority": prio,
+                                 **({"cpu_affinity": [pin[1]]} if pin else {})},
+                   f"controller.{tag}")
+        procs.start("planner", {"use_sim_time": True}, label=f"planner.{tag}")
         _measure_sim_rate(probe, 2.0, args.startup_timeout)  # warm-up
         m = _measure_sim_rate(probe, args.lockstep_seconds, 30.0)
         applied = _status_number(m["last"], "realtime_priority")
     finally:
-        stop_all(reversed(procs))
+        procs.stop()
         probe.close()
     missing = _bag_missing_ticks(bag)
     progress(f"bench loop: lockstep ({tag}) {m['steps_per_s']:.0f} steps/s, recorder missed "

@@ -39,8 +39,9 @@ from typing import Any, Sequence
 import numpy as np
 
 from aac_ros.bench.common import machine, progress, versions, write_json
-from aac_ros.bench.loop import NodeProcess, Probe, _random_goal, isolate_domain, stop_all
+from aac_ros.bench.loop import Probe, _random_goal, isolate_domain
 from aac_ros.errors import UserError
+from aac_ros.procs import NodeGroup
 
 NODES = ("recorder", "sim_arm", "controller", "planner")
 
@@ -140,7 +141,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # sim time from /clock (cheap): the probe must not compete with the recorder for CPU
     probe = Probe("aac_soak_probe", joint_states=False, clock=True, commands=False,
                   policies=True)
-    procs: dict[str, NodeProcess] = {}
+    procs = NodeGroup(log_dir=log_dir, env=env)
     sent: list[tuple[str, float]] = []
     counter = [0]
 
@@ -152,20 +153,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         sent.append((gid, t))
 
     try:
-        procs["recorder"] = NodeProcess("recorder", {"use_sim_time": True, "bag_path": str(bag)},
-                                        log_dir=log_dir, env=env)
-        procs["sim_arm"] = NodeProcess("sim_arm", {"mode": "lockstep",
-                                                   "lockstep_max_rate": float(args.rate)},
-                                       log_dir=log_dir,
-                                       env=sim_env)
-        procs["planner"] = NodeProcess("planner", {"use_sim_time": True}, log_dir=log_dir,
-                                       env=env)
-        procs["controller"] = NodeProcess("controller", {"use_sim_time": True},
-                                          log_dir=log_dir, env=env)
+        procs.start("recorder", {"use_sim_time": True, "bag_path": str(bag)})
+        procs.start("sim_arm", {"mode": "lockstep", "lockstep_max_rate": float(args.rate)},
+                    env=sim_env)
+        procs.start("planner", {"use_sim_time": True})
+        procs.start("controller", {"use_sim_time": True})
         if not probe.wait_for(lambda: probe.stamp_ns() > 100_000_000, args.startup_timeout):
             raise RuntimeError(f"the lockstep loop does not run; see the logs in {log_dir}")
         if not probe.wait_planner_ready(args.startup_timeout):
-            raise RuntimeError("the planner is not ready (no 'ready' status, no /aac/goal subscription)")
+            raise RuntimeError("the planner is not ready (no 'ready' status, no /aac/goal "
+                               "subscription)")
         period_ns = int(args.goal_period * 1e9)
 
         def run_until(wall_end: float, min_goals: int = 0) -> None:
@@ -208,7 +205,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             if time.perf_counter() - last_report >= 10.0:
                 last_report = time.perf_counter()
                 progress(f"bench soak: sim t={probe.stamp_ns() / 1e9:.1f} s, goals {len(sent)}, "
-                         f"plans {len(probe.policies)}, {(end - time.perf_counter()) / 60:.1f} min left")
+                         f"plans {len(probe.policies)}, "
+                         f"{(end - time.perf_counter()) / 60:.1f} min left")
         sample_rss()
         # let the last goals' policies arrive, then halt the loop: stop the controller
         probe.wait_for(lambda: len(probe.policies) >= len(sent), 10.0)
@@ -219,12 +217,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         k1 = probe.stamp_ns() // dt_ns
         with probe.lock:
             plans_after = [p.plan_id for p in probe.policies if p.wall >= warm_wall]
-        for name in ("planner", "sim_arm"):
-            procs[name].stop()
-        time.sleep(0.5)
-        rec_rc = procs["recorder"].stop()
+        rec_rc = procs.stop()["recorder"]  # sim_arm, planner, then (after 0.5 s) the recorder
     finally:
-        stop_all(procs.values())
+        procs.stop()
         probe.close()
     progress("bench soak: reading the bag back with rosbags")
     got = _read_bag(bag, k0, k1, dt_ns)
