@@ -1,10 +1,12 @@
 """Helpers for the stack-level tests: real node processes over real DDS, an in-test probe.
 
 * :class:`Stack` starts the nodes (``python -m aac_ros.cli run EXE --ros-args ...``) in lockstep
-  (sim time from the sim's ``/clock``) or real time, owns a :class:`~aac_ros.bench.loop.Probe`
-  (rclpy node in a background thread recording ``/diagnostics``, joint states, commands and
-  policies, and publishing goals), and stops everything in :meth:`Stack.close` (SIGINT, then
-  SIGTERM, then SIGKILL).
+  (sim time from the sim's ``/clock``) or real time as an :class:`aac_ros.procs.NodeGroup` (the
+  package's one process supervisor; :class:`NodeProcess` and :func:`stop_all` are re-exported
+  from there), owns a :class:`~aac_ros.bench.loop.Probe` (rclpy node in a background thread
+  recording ``/diagnostics``, joint states, commands and policies, and publishing goals), and
+  stops everything in :meth:`Stack.close` (the recorder last; SIGINT, then SIGTERM, then
+  SIGKILL).
 * :func:`run_cli` runs one ``aac-ros`` command to completion (for the bad-file tests).
 * Goal acknowledgements: the planner answers every goal on ``/diagnostics`` with a status whose
   values carry ``goal_id`` (= the goal's ``header.frame_id``); :func:`goal_ack` finds it.
@@ -21,7 +23,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from aac_ros.bench.loop import NodeProcess, Probe, Status, rss_kib, stop_all  # noqa: F401
+from aac_ros.bench.loop import Probe, Status
+from aac_ros.procs import NodeGroup, NodeProcess, rss_kib, stop_all  # noqa: F401 - re-exported
 
 PY = sys.executable
 
@@ -83,7 +86,7 @@ class Stack:
         self.env = dict(os.environ if env is None else env)
         self.params = {k: dict(v) for k, v in (params or {}).items()}
         self.bag_path = Path(bag_path) if bag_path else self.log_dir / "bag"
-        self.procs: dict[str, NodeProcess] = {}
+        self.procs = NodeGroup(log_dir=self.log_dir, env=self.env)
         self.generation: dict[str, int] = {}
         self.probe = Probe("aac_test_probe", **dict(probe_kw or {}))
         try:
@@ -111,10 +114,7 @@ class Stack:
         self.generation[name] = gen
         params = self.node_params(name)
         params.update(extra)
-        proc = NodeProcess(name, params, log_dir=self.log_dir, env=self.env,
-                           label=f"{name}.{gen}")
-        self.procs[name] = proc
-        return proc
+        return self.procs.start(name, params, label=f"{name}.{gen}")
 
     def __getitem__(self, name: str) -> NodeProcess:
         return self.procs[name]
@@ -123,10 +123,7 @@ class Stack:
         return self.procs[name].stop(sig)
 
     def close(self) -> None:
-        # Recorder last, so it sees the others' final messages.
-        order = [n for n in self.procs if n != "recorder"] + (
-            ["recorder"] if "recorder" in self.procs else [])
-        stop_all(self.procs[n] for n in order)
+        self.procs.stop()  # the recorder last, so it sees the others' final messages
         self.probe.close()
         # "never a traceback": not at start, not while running, not while being stopped; nor
         # an exception an executor caught in a callback ("Exception in 'subscriptions'
@@ -169,8 +166,8 @@ def is_planner_status(st: Status) -> bool:
 def goal_ack(probe: Probe, goal_id: str, timeout: float = 20.0,
              since: float = 0.0) -> Status | None:
     """The planner's acknowledgement of goal ``goal_id`` (accepted or rejected)."""
-    return probe.wait_status(lambda st: is_planner_status(st) and st.values.get("goal_id") == goal_id,
-                             timeout, since)
+    return probe.wait_status(
+        lambda st: is_planner_status(st) and st.values.get("goal_id") == goal_id, timeout, since)
 
 
 def is_rejection(st: Status) -> bool:
