@@ -11,12 +11,17 @@ current state has arrived, so a run is deterministic for a seed):
   flight time, start "now" = sim time 0, while the sim waits at t = 0 for its first command).
   Once it has acknowledged the goal, the ``controller`` process is started with
   ``wait_for_plan``; it receives the (transient-local) policy and answers the sim's states from
-  then on (the sim re-publishes its t = 0 state until the first command). The AAC weights and ``dt`` come
-  from the experiment config (``-p`` overrides of ``config/planner.yaml``), and so does the
-  controller's ``torque_at_midstep``.
+  then on (the sim re-publishes its t = 0 state until the first command). The AAC weights and
+  ``dt`` come from the experiment config (``-p`` overrides of ``config/planner.yaml``), and so
+  does the controller's ``torque_at_midstep``.
 * **CTC, CTC/MJ**: there is no CTC node in the package. An rclpy node inside this process
   answers each joint state with the CTC torque (:class:`aac_ros.core.baselines.CTC`) on
   ``/effort_controller/commands``, using the same lockstep handshake as the controller node.
+
+A trial's node processes are an :class:`aac_ros.procs.NodeGroup` (the package's process
+supervisor, as for ``aac-ros up``): each with ``--params-file config/EXE.yaml`` and the trial's
+``-p`` overrides, its log in a temporary directory (a dead node is reported with its last
+stderr line), stopped at the end of the trial (SIGINT, then SIGTERM, then SIGKILL).
 
 The trial's angles are the received ``/joint_states`` positions at stamps ``k·dt``, and its
 torques are their ``effort`` (the torque applied over the step that led to the state). The
@@ -31,12 +36,14 @@ from __future__ import annotations
 import math
 import os
 import random
-import signal
-import subprocess
+import shutil
+import tempfile
 import time
 from typing import Any, Sequence
 
 import numpy as np
+
+from aac_ros.procs import NodeGroup
 
 
 #: Wall-clock limits (s) for one trial's steps.
@@ -82,52 +89,6 @@ def sim_params(options: dict | None) -> dict[str, str]:
     return out
 
 
-class _Procs:
-    """Node processes of one trial; :meth:`stop` ends them (SIGINT, then SIGKILL)."""
-
-    def __init__(self, env: dict[str, str]) -> None:
-        self.env = env
-        self.procs: dict[str, subprocess.Popen] = {}
-
-    def start(self, exe: str, params: dict[str, str]) -> None:
-        from aac_ros.stack import node_command
-
-        args: list[str] = []
-        for k, v in params.items():
-            args += ["-p", f"{k}:={v}"]
-        self.procs[exe] = subprocess.Popen(node_command(exe, args), env=self.env,
-                                           stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                           stderr=subprocess.PIPE, start_new_session=True)
-
-    def dead(self) -> dict[str, int]:
-        return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
-
-    def describe_dead(self) -> str:
-        parts = []
-        for name, code in self.dead().items():
-            err = self.procs[name].stderr.read().decode(errors="replace").strip().splitlines()
-            parts.append(f"{name} exited {code}" + (f": {err[-1]}" if err else ""))
-        return "; ".join(parts)
-
-    def stop(self, timeout: float = 10.0) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                try:
-                    p.send_signal(signal.SIGINT)
-                except ProcessLookupError:
-                    pass
-        end = time.monotonic() + timeout
-        for p in self.procs.values():
-            try:
-                p.wait(max(0.1, end - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
-            if p.stderr is not None:
-                p.stderr.close()
-        self.procs.clear()
-
-
 class RosTrialRunner:
     """:class:`~aac_ros.experiments.flash_hogan.TrialRunner` whose evaluation trials
     (``keep=True``) run through the node stack; other trials run in-process."""
@@ -146,6 +107,8 @@ class RosTrialRunner:
         os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(1, 200)))
         os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
         self.env = dict(os.environ)
+        # node logs of the current trial (overwritten by the next; removed by close())
+        self.log_dir = tempfile.mkdtemp(prefix="aac_ros_through_ros_")
         self.local = TrialRunner(model, settings)
         self.model = model
         self.s = settings
@@ -228,7 +191,7 @@ class RosTrialRunner:
         steps = move.steps
         ctc = None if controller == "aac" else self.local.ctc_controller(controller, move, gains)
         self._reset(ctc, steps)
-        procs = _Procs(self.env)
+        procs = NodeGroup(log_dir=self.log_dir, env=self.env, params_file=True)
         try:
             procs.start("sim_arm", {"mode": "lockstep", "noise_c": repr(float(noise)),
                                     "seed": str(int(seed)), "dt": repr(s.dt),
@@ -264,7 +227,7 @@ class RosTrialRunner:
                 return True
         return False
 
-    def _start_aac(self, procs: _Procs, move: Any, q_scale: float) -> None:
+    def _start_aac(self, procs: NodeGroup, move: Any, q_scale: float) -> None:
         s = self.s
         a = s.aac
         sim_time = {"use_sim_time": "true"}
@@ -303,6 +266,7 @@ class RosTrialRunner:
             self.node.destroy_node()
         finally:
             self._rclpy.try_shutdown()
+            shutil.rmtree(self.log_dir, ignore_errors=True)
 
     # in-process parts used by the study directly
     def aac_policy(self, move: Any, q_scale: float = 1.0) -> Any:
