@@ -59,6 +59,9 @@ flash_hogan:
     ki_grid: [0.0, 100.0, 10000.0]
     levels: 1                  # refinement levels (3x3x3 around the best, spacing halved)
     start_gains: [100.0, 20.0, 0.0]   # evaluated first; the search never returns worse
+    # Table-I level only: re-tune with these saturation caps (null = none) and report the
+    # energy and error ratios to AAC (results.json saturation_sensitivity, table1.md)
+    saturation_sensitivity: [0.001, 0.01, 0.1, null]
   quick:                       # --quick: a smoke run (tests)
     moves: [[T1, T2, 0.60], [T2, T6, 0.90]]
     noise_levels: [10.0, 1.0]
@@ -69,3 +72,4 @@ flash_hogan:
     ki_grid: [0.0]
     levels: 0
     pareto_q_scales: [0.01, 1.0, 100.0]
+    saturation_sensitivity: [0.01, null]

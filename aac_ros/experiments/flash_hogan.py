@@ -123,12 +123,14 @@ def load_settings(path: str | Path | None = None, *, quick: bool = False, seed: 
     try:
         doc = yaml.safe_load(p.read_text(encoding="utf-8"))
     except OSError as exc:
-        raise UserError(f"cannot read experiment config {str(p)!r}: {exc.strerror or exc}") from None
+        raise UserError(f"cannot read experiment config {str(p)!r}: "
+                        f"{exc.strerror or exc}") from None
     except yaml.YAMLError as exc:
         raise UserError(f"experiment config {str(p)!r} is not valid YAML: "
                         f"{str(exc).splitlines()[0]}") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("flash_hogan"), dict):
-        raise UserError(f"experiment config {str(p)!r}: expected a top-level 'flash_hogan:' mapping")
+        raise UserError(f"experiment config {str(p)!r}: expected a top-level 'flash_hogan:' "
+                        "mapping")
     c = dict(doc["flash_hogan"])
     q = dict(c.get("quick") or {}) if quick else {}
     try:
@@ -149,7 +151,8 @@ def load_settings(path: str | Path | None = None, *, quick: bool = False, seed: 
                     raise UserError(f"flash_hogan config: move {m!r} names unknown target {t!r} "
                                     f"(known: {', '.join(targets)})")
             if a == b:
-                raise UserError(f"flash_hogan config: move {m!r} starts and ends at the same target")
+                raise UserError(f"flash_hogan config: move {m!r} starts and ends at the same "
+                                "target")
             moves.append((a, b, f))
         if not moves:
             raise UserError("flash_hogan config: no moves")
@@ -163,11 +166,13 @@ def load_settings(path: str | Path | None = None, *, quick: bool = False, seed: 
                 ctc[key] = q[key]
         aac_out = {k: _num(aac[k], f"aac.{k}", positive=(k == "q")) for k in
                    ("p_angle", "p_integral", "p_velocity", "q")}
-        aac_out["pareto_q_scales"] = [_num(v, "aac.pareto_q_scales") for v in aac["pareto_q_scales"]]
+        aac_out["pareto_q_scales"] = [_num(v, "aac.pareto_q_scales")
+                                      for v in aac["pareto_q_scales"]]
         aac_out["torque_at_midstep"] = bool(aac.get("torque_at_midstep", True))
         integral = str(ctc.get("integral", "window"))
         if integral not in ("window", "full"):
-            raise UserError(f"flash_hogan config: ctc.integral must be 'window' or 'full', got {integral!r}")
+            raise UserError("flash_hogan config: ctc.integral must be 'window' or 'full', "
+                            f"got {integral!r}")
         lim = ctc.get("integral_limit")
         ctc_out = {
             "integral": integral,
@@ -181,6 +186,9 @@ def load_settings(path: str | Path | None = None, *, quick: bool = False, seed: 
             "levels": int(ctc.get("levels", 1)),
             "start_gains": [_num(v, "ctc.start_gains", positive=False)
                             for v in ctc.get("start_gains", [100.0, 20.0, 0.0])],
+            "saturation_sensitivity": [
+                None if v is None else _num(v, "ctc.saturation_sensitivity", positive=False)
+                for v in q.get("saturation_sensitivity", ctc.get("saturation_sensitivity", []))],
         }
         if len(ctc_out["start_gains"]) != 3:
             raise UserError("flash_hogan config: ctc.start_gains must be [Kp, Kv, Ki]")
@@ -309,7 +317,8 @@ class TrialRunner:
         else:
             ref = Reference.from_path(move.mj, move.flight, self.s.window, self.s.dt)
         c = self.s.ctc
-        return CTC(*gains, ref, self.model, integral=c["integral"], integral_limit=c["integral_limit"])
+        return CTC(*gains, ref, self.model, integral=c["integral"],
+                   integral_limit=c["integral_limit"])
 
     def aac_policy(self, move: Move, q_scale: float = 1.0) -> Any:
         """The AAC policy of a move (deterministic: solved once, cached; noise-independent)."""
@@ -418,19 +427,15 @@ def _sane(v: np.ndarray, vmax: float) -> bool:
 
 def _aac_policy(model: Any, move: Move, s: Settings, q_scale: float) -> tuple[Any, np.ndarray]:
     """Solve the paper's reach problem for a move; returns ``(Policy, hold_K)``."""
-    from aac_ros.core import policy as pol
-    from aac_ros.core import riccati
-    from aac_ros.core.aac_problem import ReachWeights, reach_problem
+    from aac_ros.core.aac_problem import ReachWeights
     from aac_ros.core.hold import hold_gains
+    from aac_ros.core.planning import plan_goal
 
     a = s.aac
     weights = ReachWeights(p_angle=a["p_angle"], p_integral=a["p_integral"],
                            p_velocity=a["p_velocity"], q=a["q"] * q_scale)
-    problem = reach_problem(move.q_end[None, :], [move.flight], dt=s.dt, window=s.window,
-                            weights=weights)
-    solution = riccati.solve(problem)
-    policy = pol.Policy.from_solution(solution, problem.y[:, :, 0], move.q_end, plan_id=1,
-                                      start_ns=0)
+    policy = plan_goal(move.q_end[None, :], [move.flight], move.q_end, dt=s.dt, window=s.window,
+                       weights=weights, plan_id=1, start_ns=0).policy
     hold_K = hold_gains(s.dt, weights)
     return policy, hold_K
 
@@ -492,7 +497,8 @@ def _stats(trials: list[Trial]) -> dict:
     gm, gs = ms("energy_nograv")
     return {"error_mean": em, "error_sd": es, "energy_mean": nm, "energy_sd": ns,
             "energy_nograv_mean": gm, "energy_nograv_sd": gs,
-            "saturation_fraction_mean": float(arr("saturation_fraction").mean()) if ok else math.nan,
+            "saturation_fraction_mean": (float(arr("saturation_fraction").mean()) if ok
+                                         else math.nan),
             "unstable_trials": len(trials) - len(ok)}
 
 
@@ -598,6 +604,8 @@ class Study:
         self.kin: dict[float, dict[str, dict]] = {}
         self.grid: dict[float, dict[str, Any]] = {}
         self.pareto_aac: dict[float, list[dict]] = {}
+        self._train_cache: dict[tuple, Trial] = {}
+        self.sensitivity: list[dict] = []
 
     # ---------------------------------------------------------------- work estimate
     def planned_units(self) -> int:
@@ -608,29 +616,50 @@ class Study:
                      + len(self.s.aac["pareto_q_scales"]) * len(self.moves) * self.s.train_trials)
         return per_level * len(self.s.noise_levels)
 
+    def sensitivity_units(self) -> int:
+        """Progress units of :meth:`saturation_sensitivity` (Table-I level only)."""
+        c = self.s.ctc
+        extra = sum(1 for cap in c["saturation_sensitivity"] if cap != c["max_saturation_fraction"])
+        coarse = len(c["kp_grid"]) * len(c["kv_grid"]) * len(c["ki_grid"]) + 1 + 27 * c["levels"]
+        return 2 * extra * len(self.moves) * (coarse * self.s.train_trials + self.s.eval_trials)
+
     def _tick(self, n: int, label: str) -> None:
         if self.progress is not None:
             self.progress.advance(n, label)
 
     # ---------------------------------------------------------------- grid search
-    def tune(self, kind: str, noise_index: int, noise: float) -> Any:
+    def tune(self, kind: str, noise_index: int, noise: float,
+             max_saturation: float | None | str = "config") -> Any:
+        """Grid search of ``kind``'s gains on the training seeds; a gain set is rejected when a
+        training trial saturates more than ``max_saturation`` of its (tick, joint) pairs
+        (default the config's ``ctc.max_saturation_fraction``; None: never). Training trials
+        are cached per (kind, noise, gains, move, seed): a re-tune with another cap re-runs
+        none of them."""
         from aac_ros.core.baselines import GainResult, grid_search_pid
 
         s = self.s
+        cap = s.ctc["max_saturation_fraction"] if max_saturation == "config" else max_saturation
         per_gain = len(self.moves) * s.train_trials
         seeds = [[trial_seed(s.seed, "train", noise_index, mi, j) for j in range(s.train_trials)]
                  for mi in range(len(self.moves))]
-        label = f"tune {LABELS[kind]} c={noise:g}"
+        label = f"tune {LABELS[kind]} c={noise:g}" + ("" if max_saturation == "config" else
+                                                      f" (saturation cap {cap})")
+
+        def trial(mi: int, seed: int, gains: tuple) -> Trial:
+            key = (kind, noise, gains, mi, seed)
+            if key not in self._train_cache:
+                self._train_cache[key] = self.runner.run(kind, self.moves[mi], noise, seed,
+                                                         gains=gains, nograv=False)
+            return self._train_cache[key]
 
         def evaluate(kp: float, kv: float, ki: float) -> GainResult:
             errs, ens, done = [], [], 0
-            for mi, move in enumerate(self.moves):
+            for mi in range(len(self.moves)):
                 for seed in seeds[mi]:
-                    tr = self.runner.run(kind, move, noise, seed, gains=(kp, kv, ki),
-                                         nograv=False)
+                    tr = trial(mi, seed, (kp, kv, ki))
                     done += 1
                     reason = ("unstable" if tr.unstable else "saturation"
-                              if tr.saturation_fraction > s.ctc["max_saturation_fraction"] else "")
+                              if cap is not None and tr.saturation_fraction > cap else "")
                     if reason:
                         self._tick(per_gain - done + 1, label)
                         return GainResult(kp, kv, ki, math.inf, math.inf, ok=False, reason=reason,
@@ -646,13 +675,88 @@ class Study:
 
         c = s.ctc
         result = grid_search_pid(evaluate, c["kp_grid"], c["kv_grid"], c["ki_grid"],
-                                 levels=c["levels"], start=tuple(c["start_gains"]), progress=skipped)
+                                 levels=c["levels"], start=tuple(c["start_gains"]),
+                                 progress=skipped)
         # refinement may evaluate fewer than 27 new points (cached): settle the progress estimate
-        planned = (len(c["kp_grid"]) * len(c["kv_grid"]) * len(c["ki_grid"]) + 1 + 27 * c["levels"])
+        planned = len(c["kp_grid"]) * len(c["kv_grid"]) * len(c["ki_grid"]) + 1 + 27 * c["levels"]
         missing = planned - len(result.history)
         if missing > 0:
             self._tick(missing * per_gain, label)
         return result
+
+    def saturation_sensitivity(self, noise_index: int, noise: float, grid_hist: dict,
+                               level_trials: dict[str, list[Trial]]) -> list[dict]:
+        """CTC and CTC/MJ re-tuned with every saturation cap of ``ctc.saturation_sensitivity``
+        (None: no cap) and evaluated on the evaluation seeds: gains, error, energy and their
+        ratios to AAC's (the same seeds). The config's cap is the study's own result."""
+        s = self.s
+        aac = _stats(level_trials["aac"])
+        rows = []
+        for cap in s.ctc["saturation_sensitivity"]:
+            row: dict[str, Any] = {"max_saturation_fraction": cap}
+            for kind in ("ctc", "ctc_mj"):
+                own = cap == s.ctc["max_saturation_fraction"]
+                res = grid_hist[kind] if own else self.tune(kind, noise_index, noise,
+                                                            max_saturation=cap)
+                gains = tuple(res.best.gains)
+                if own or gains == tuple(grid_hist[kind].best.gains):
+                    trs = level_trials[kind]
+                    if not own:
+                        self._tick(len(self.moves) * s.eval_trials, "saturation sensitivity")
+                else:
+                    trs = []
+                    for mi, move in enumerate(self.moves):
+                        for j in range(s.eval_trials):
+                            trs.append(self.runner.run(
+                                kind, move, noise, trial_seed(s.seed, "eval", noise_index, mi, j),
+                                gains=gains))
+                            self._tick(1, f"saturation sensitivity {LABELS[kind]} cap {cap}")
+                st = _stats(trs)
+                row[kind] = {
+                    "gains": dict(zip(("Kp", "Kv", "Ki"), gains)),
+                    "error_mean": st["error_mean"], "energy_mean": st["energy_mean"],
+                    "saturation_fraction_mean": st["saturation_fraction_mean"],
+                    "unstable_trials": st["unstable_trials"],
+                    "energy_ratio_over_aac": st["energy_mean"] / aac["energy_mean"],
+                    "error_ratio_over_aac": st["error_mean"] / aac["error_mean"],
+                    "rejected_for_saturation": sum(1 for r in res.history
+                                                   if r.reason == "saturation")}
+            rows.append(row)
+        return rows
+
+    def window_gains(self) -> dict:
+        """The feedback gains of AAC's plan in the task window (paper's weights, q scale 1):
+        ``u_j = w1 − Kp θ_j − Ki θ̄_j − Kv θ̇_j`` with ``(Kp, Ki, Kv) = −w2_k[j, (j, n+j, 2n+j)]``
+        at every window step of every move, per joint: median and 10/90 % over those steps;
+        beside them the steady-state regulator of the same weights (``hold_gains``, what the
+        controller holds with after a plan)."""
+        n = self.model.n
+        cols = {"Kp": 0, "Ki": n, "Kv": 2 * n}
+        per: dict[str, list[np.ndarray]] = {k: [] for k in cols}
+        hold_K = None
+        for move in self.moves:
+            policy, hold_K = self.runner.aac_policy(move)
+            w2 = policy.w2[move.window_mask[:policy.steps]]
+            for name, c in cols.items():
+                per[name].append(-w2[:, np.arange(n), c + np.arange(n)])
+        out: dict[str, Any] = {}
+        for stat, f in (("median", np.median), ("p10", lambda a, axis: np.percentile(a, 10, axis)),
+                        ("p90", lambda a, axis: np.percentile(a, 90, axis))):
+            out[stat] = {name: f(np.concatenate(v), axis=0).tolist() for name, v in per.items()}
+        try:
+            from aac_ros.core.hold import hold_gains
+        except ImportError:                      # before riccati was split into modules
+            from aac_ros.core.riccati import hold_gains
+        out["steady_state_same_weights"] = dict(zip(("Kp", "Ki", "Kv"), map(float, hold_K)))
+        out["holding_regulator"] = dict(zip(("Kp", "Ki", "Kv"),
+                                            map(float, hold_gains(self.s.dt))))
+        out["definition"] = ("per joint, over the task-window steps of every move: "
+                             "Kp, Ki, Kv = -w2_k[j, (j, n+j, 2n+j)] of the solved plan "
+                             "(q scale 1); steady_state_same_weights: hold_gains of the "
+                             "paper's window weights (infinite horizon); holding_regulator: "
+                             "hold_gains with its default weights (HOLD_WEIGHTS: p_integral "
+                             "1e6), what the controller holds a posture with")
+        return out
 
     # ---------------------------------------------------------------- run
     def run(self) -> dict:
@@ -727,11 +831,16 @@ class Study:
                                                 if r.ok and math.isfinite(r.error)]
                                             for k in ("ctc", "ctc_mj")}),
                                         "claims_ci": claim_intervals(level_trials, s.seed),
-                                        "pareto_aac": pts}
+                                        "pareto_aac": pts,
+                                        "pareto_aac_envelope": pareto_envelope(pts)}
+            if ni == 0:
+                self.sensitivity = self.saturation_sensitivity(ni, noise, grid_hist, level_trials)
         main_key = f"{s.noise_levels[0]:g}"
         return {
             "controllers": levels_out[main_key]["controllers"],
             "claims": levels_out[main_key]["claims"],
+            "saturation_sensitivity": self.sensitivity,
+            "aac_window_gains": self.window_gains(),
             "table1_noise_c": s.noise_levels[0],
             "by_noise": levels_out,
             "settings": s.to_dict(),
@@ -781,11 +890,24 @@ def claim_intervals(trials: dict[str, list[Trial]], seed: int = 0, n: int = 2000
     return out
 
 
+def pareto_envelope(front: list[dict]) -> list[dict]:
+    """The non-dominated points of the AAC front (over the q scale): those no other point
+    matches or beats on both energy and error. Sorted by energy, their errors strictly fall
+    (the monotone envelope; the q-scale front itself can double back: a stiffer AAC that
+    saturates uses more energy for more error)."""
+    pts = sorted((p for p in front if math.isfinite(p["error"]) and math.isfinite(p["energy"])
+                  and p["error"] > 0), key=lambda p: (p["energy"], p["error"]))
+    out: list[dict] = []
+    for p in pts:
+        if not out or p["error"] < out[-1]["error"]:
+            out.append(p)
+    return out
+
+
 def front_energy_at(front: list[dict], error: float) -> float | None:
-    """Energy of the AAC front (over the q scale) at a given task error, log-log interpolated;
-    None when ``error`` is outside the front's range."""
-    pts = sorted((p["error"], p["energy"]) for p in front
-                 if math.isfinite(p["error"]) and math.isfinite(p["energy"]) and p["error"] > 0)
+    """Energy of the AAC front's monotone envelope (:func:`pareto_envelope`) at a given task
+    error, log-log interpolated; None when ``error`` is outside the envelope's range."""
+    pts = sorted((p["error"], p["energy"]) for p in pareto_envelope(front))
     if not pts or not math.isfinite(error) or error < pts[0][0] or error > pts[-1][0]:
         return None
     le = np.log([p[0] for p in pts])
@@ -794,7 +916,8 @@ def front_energy_at(front: list[dict], error: float) -> float | None:
 
 
 def front_dominance(front: list[dict], points: list[tuple[float, float]]) -> dict:
-    """How many (error, energy) gain-grid points the AAC front beats on energy at equal error.
+    """How many (error, energy) gain-grid points the AAC front (its monotone envelope) beats on
+    energy at equal error.
 
     Only points whose error lies inside the front's error range count (``compared``);
     ``dominated`` of them need more energy than the front at their error.
@@ -973,8 +1096,8 @@ def table1(results: dict) -> str:
         tag = " (Table I, the paper's level)" if float(key) == results["table1_noise_c"] else ""
         lines += [f"## Noise c = {key}{tag}", "",
                   "| | CTC | CTC/MJ | AAC |", "|---|---|---|---|",
-                  f"| Error, paper | {PAPER['error']['ctc']:.0f} | {PAPER['error']['ctc_mj']:.0f} | "
-                  f"{PAPER['error']['aac']:.0f} |",
+                  f"| Error, paper | {PAPER['error']['ctc']:.0f} | "
+                  f"{PAPER['error']['ctc_mj']:.0f} | {PAPER['error']['aac']:.0f} |",
                   "| Error, ours (rad²·s) | " + " | ".join(
                       _pm(c[k]["error_mean"], c[k]["error_sd"]) for k in CONTROLLERS) + " |",
                   "| Error × 2e5 (scaled by the cost's p on angles), ours | " + " | ".join(
@@ -1007,6 +1130,61 @@ def table1(results: dict) -> str:
                   f"| Trials | {c['ctc']['trials']} | {c['ctc_mj']['trials']} | "
                   f"{c['aac']['trials']} |",
                   ""]
+    if "aac_window_gains" in results:
+        lines += ["## AAC's gains in the task window", "", window_gains_text(results), ""]
+    if results.get("saturation_sensitivity"):
+        lines += [f"## Saturation cap of the gain search (c = {results['table1_noise_c']:g})", "",
+                  "CTC and CTC/MJ re-tuned with the cap on saturated (tick, joint) pairs "
+                  "(`ctc.max_saturation_fraction`) varied; evaluation seeds, ratios to AAC.", "",
+                  sensitivity_table(results)]
+    return "\n".join(lines) + "\n"
+
+
+def _joints_same(values: list[float]) -> str:
+    """``"520"`` when every joint has the same value (to 3 digits), else ``"a–b"``."""
+    lo, hi = f"{min(values):.3g}", f"{max(values):.3g}"
+    return lo if lo == hi else f"{lo}–{hi}"
+
+
+def window_gains_text(results: dict) -> str:
+    """One sentence (for docs/experiment.md and table1.md) on AAC's gains in the task window,
+    from ``results["aac_window_gains"]``."""
+    g = results["aac_window_gains"]
+    med, lo, hi = g["median"], g["p10"], g["p90"]
+    parts = [f"{k} {_joints_same(med[k])} ({_joints_same(lo[k])} … {_joints_same(hi[k])})"
+             for k in ("Kp", "Kv", "Ki")]
+
+    def gains(d: dict) -> str:
+        return f"Kp {d['Kp']:.3g}, Kv {d['Kv']:.3g}, Ki {d['Ki']:.3g}"
+
+    return ("In the task window AAC's plan has the feedback gains " + ", ".join(parts)
+            + " (median, and 10–90 % in brackets, over the window steps of all moves; "
+            "the same on every joint). The steady-state regulator of the same weights would "
+            f"have {gains(g['steady_state_same_weights'])}; the regulator the controller holds "
+            f"a posture with after a plan (`hold_gains`, p_integral 10⁶) has "
+            f"{gains(g['holding_regulator'])}.")
+
+
+def sensitivity_table(results: dict) -> str:
+    """Markdown rows of ``results["saturation_sensitivity"]``: the Table-I level re-tuned with
+    other saturation caps."""
+    rows = results.get("saturation_sensitivity") or []
+    if not rows:
+        return ""
+
+    def cap_cell(c: float | None) -> str:
+        return "none" if c is None else f"{100 * c:g} %"
+
+    lines = ["| saturation cap | CTC gains Kp, Kv, Ki | CTC energy / AAC | CTC error / AAC "
+             "| CTC/MJ gains Kp, Kv, Ki | CTC/MJ energy / AAC | CTC/MJ error / AAC |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        cells = [cap_cell(r["max_saturation_fraction"])]
+        for kind in ("ctc", "ctc_mj"):
+            k = r[kind]
+            cells += ["{Kp:.3g}, {Kv:.3g}, {Ki:.3g}".format(**k["gains"]),
+                      f"{k['energy_ratio_over_aac']:.3g}", f"{k['error_ratio_over_aac']:.3g}"]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -1120,7 +1298,9 @@ def figures(study: Study, out: Path) -> list[str]:
     written += _save(plt, fig, out / "variability.png")
 
     # Pareto: error vs energy
-    fig, axes = _level_panels(plt, len(s.noise_levels), 4.0)
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    fig, axes = _level_panels(plt, len(s.noise_levels), 4.4)
     for i, c in enumerate(s.noise_levels):
         ax = axes[0, i]
         for kind in ("ctc", "ctc_mj"):
@@ -1130,19 +1310,29 @@ def figures(study: Study, out: Path) -> list[str]:
                            color=COLORS[kind], alpha=0.6, label=f"{LABELS[kind]} gain grid")
                 b = study.grid[c][kind].best
                 ax.scatter([b.energy], [b.error], s=70, marker="*", color=COLORS[kind],
-                           edgecolor="k")
+                           edgecolor="k", label=f"{LABELS[kind]} chosen: Kp {b.Kp:.3g}, "
+                           f"Kv {b.Kv:.3g}, Ki {b.Ki:.3g}")
         pts = [p for p in study.pareto_aac[c] if math.isfinite(p["error"])]
-        ax.plot([p["energy"] for p in pts], [p["error"] for p in pts], "o-", color=COLORS["aac"],
-                label="AAC, q scale")
+        env = pareto_envelope(pts)
+        ax.scatter([p["energy"] for p in pts], [p["error"] for p in pts], s=22,
+                   facecolors="none", edgecolors=COLORS["aac"], label="AAC, q scale (all)")
+        ax.plot([p["energy"] for p in env], [p["error"] for p in env], "o-", color=COLORS["aac"],
+                label="AAC front (non-dominated)")
         for p in pts:
             ax.annotate(f"{p['q_scale']:g}", (p["energy"], p["error"]), fontsize=6,
                         xytext=(3, 3), textcoords="offset points")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        # energy: labels at 1, 2, 5 × 10^k only (matplotlib's minor labels overlapped)
+        ax.xaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _pos: f"{x:g}"))
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.yaxis.set_minor_formatter(NullFormatter())
+        ax.tick_params(axis="x", labelrotation=30)
         ax.set_xlabel("energy ∫τ'τ dt (training trials)")
         ax.set_ylabel("task error (rad²·s)")
         ax.set_title(f"c = {c:g}")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=6, loc="best")
     written += _save(plt, fig, out / "pareto.png")
     return written
 
@@ -1165,7 +1355,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", default=None,
                    help="noise level(s) c, comma-separated; the first is Table I's "
                         "(default: the config's, 10 then 1)")
-    p.add_argument("--config", default=None, help="experiment YAML (default config/flash_hogan.yaml)")
+    p.add_argument("--config", default=None,
+                   help="experiment YAML (default config/flash_hogan.yaml)")
     p.add_argument("--through-ros", action="store_true",
                    help="run the evaluation trials through the node stack (sim_arm, planner, "
                         "controller processes) in lockstep")
@@ -1180,7 +1371,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             noise = [float(x) for x in str(args.noise).split(",") if x.strip()]
         except ValueError:
-            raise UserError(f"--noise: expected comma-separated numbers, got {args.noise!r}") from None
+            raise UserError(f"--noise: expected comma-separated numbers, "
+                            f"got {args.noise!r}") from None
         if not noise or any(not math.isfinite(c) or c < 0 for c in noise):
             raise UserError(f"--noise: levels must be finite numbers >= 0, got {args.noise!r}")
     settings = load_settings(args.config, quick=args.quick, seed=args.seed, noise=noise)
@@ -1188,7 +1380,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise UserError(f"--out {str(out)!r}: cannot create directory: {exc.strerror or exc}") from None
+        raise UserError(f"--out {str(out)!r}: cannot create directory: "
+                        f"{exc.strerror or exc}") from None
 
     from aac_ros.core.model import ArmModel
 
@@ -1201,7 +1394,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.perf_counter()
     try:
         study = Study(model, settings, runner=runner)
-        progress = Progress(study.planned_units())
+        progress = Progress(study.planned_units() + study.sensitivity_units())
         study.progress = progress
         try:
             results = study.run()
