@@ -143,6 +143,51 @@ DIAG_RECORDER_BAG = "aac_ros/recorder/bag"
 GOAL_ACK = "aac_ros/planner/goal"
 
 
+# ---- reason codes --------------------------------------------------------------------------
+# The ``reason`` value of a WARN/ERROR status (and of a rejected goal's acknowledgement): short
+# codes for programs, the status message says the rest in words.
+
+#: A goal that :func:`aac_ros.core.goal.validate_goal` rejects.
+GOAL_REASONS = ("empty", "duplicate_joint", "unknown_joint", "missing_joint", "wrong_length",
+                "not_finite", "outside_limits", "bad_time", "horizon", "start_in_past",
+                "start_too_late")
+#: The state a goal would be planned from is unusable (:func:`aac_ros.core.goal.validate_state`,
+#: :func:`~aac_ros.core.goal.validate_clock`).
+STATE_REASONS = ("no_state", "state_not_finite", "clock_mismatch")
+#: A hand goal's own (:func:`aac_ros.core.goal.hand_goal_posture`, the planner's frame check).
+HAND_REASONS = ("not_finite", "unknown_frame", "unreachable")
+#: The planner's: the solve failed, the clock went back, an unexpected exception, a newer goal
+#: (result "superseded").
+PLANNER_REASONS = ("solver", "clock_restarted", "internal_error", "superseded")
+
+#: The controller's faults (:mod:`aac_ros.core.safety`; ``fault`` / ``reason`` of its ERROR).
+STATE_NOT_FINITE = "state_not_finite"
+STATE_OUT_OF_RANGE = "state_out_of_range"
+STATE_UNUSABLE = "state_unusable"
+STAMP_FROZEN = "stamp_frozen"
+STAMP_BACKWARDS = "stamp_backwards"
+STAMP_LEAP = "stamp_leap"
+CLOCK_RESTARTED = "clock_restarted"
+CLOCK_JUMPED = "clock_jumped"
+TORQUE_NOT_FINITE = "torque_not_finite"
+INTERNAL_ERROR = "internal_error"
+POLICY_REJECTED = "policy_rejected"
+CONTROLLER_REASONS = (STATE_NOT_FINITE, STATE_OUT_OF_RANGE, STATE_UNUSABLE, STAMP_FROZEN,
+                      STAMP_BACKWARDS, STAMP_LEAP, CLOCK_RESTARTED, CLOCK_JUMPED,
+                      TORQUE_NOT_FINITE, INTERNAL_ERROR, POLICY_REJECTED)
+
+#: A policy the controller refuses (:class:`aac_ros.core.safety.PolicyRejected`; its ERROR's
+#: ``reason`` is ``"<code>: <text>"``).
+POLICY_REASONS = ("joint_count", "dt", "horizon", "bounds", "target_out_of_limits",
+                  "start_time", "malformed")
+
+#: ``sim_arm``'s: no command for ``command_timeout`` (real time: the safe action), a command
+#: with NaN/inf refused, the integration diverged (stopped), commands clipped or undecodable.
+SIM_REASONS = ("no_command", "nonfinite_command", "diverged", "bad_command")
+#: The time-source check of the planner and controller (WARN ``aac_ros/<node>/time_source``).
+TIME_SOURCE_REASONS = ("clock_without_sim_time", "sim_time_without_clock")
+
+
 def normalize_namespace(namespace: str) -> str:
     """``"arm2"``, ``"/arm2/"`` → ``"/arm2"``; ``""`` or ``"/"`` → ``""`` (no namespace).
 

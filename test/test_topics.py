@@ -51,3 +51,43 @@ def test_every_topic_parameter_defaults_to_a_contract_name():
     assert len(rows) >= 10
     for param, default in rows:
         assert default in names, f"{param} = {default!r} is not in aac_ros.topics"
+
+
+def _codes(pattern: str) -> dict[str, set[str]]:
+    """Reason-code string literals matched by ``pattern`` (group 1) per source file."""
+    found: dict[str, set[str]] = {}
+    for path in (ROOT / "aac_ros").rglob("*.py"):
+        codes = set(re.findall(pattern, path.read_text()))
+        if codes:
+            found[str(path.relative_to(ROOT))] = codes
+    return found
+
+
+@pytest.mark.parametrize("pattern, catalogue", [
+    (r'GoalRejected\(\s*"(\w+)"', topics.GOAL_REASONS + topics.STATE_REASONS
+     + topics.HAND_REASONS),
+    (r'_rejection\(\w+, "(\w+)"', topics.PLANNER_REASONS),
+    (r'PolicyRejected\(\s*"(\w+)"', topics.POLICY_REASONS),
+    (r'reason = (?:WARN|ERROR|reason or), "(\w+)"|reason = reason or "(\w+)"',
+     topics.SIM_REASONS),
+])
+def test_every_reason_code_in_the_source_is_in_the_contract(pattern, catalogue):
+    found = _codes(pattern)
+    assert found, f"no code matched {pattern!r}: the test no longer sees the source"
+    for path, codes in found.items():
+        codes = {c for group in codes for c in (group if isinstance(group, tuple) else (group,))
+                 if c}
+        assert codes <= set(catalogue), f"{path}: {sorted(codes - set(catalogue))} not in topics"
+
+
+def test_controller_faults_are_contract_constants():
+    """Every fault the controller enters is named by a constant of the contract."""
+    for code in topics.CONTROLLER_REASONS:
+        assert getattr(topics, code.upper()) == code
+    calls = []
+    for rel in ("aac_ros/core/safety.py", "aac_ros/nodes/controller.py"):
+        calls += re.findall(r"(?:_enter_fault|\.fail)\((?:topics\.)?(\w+),",
+                            (ROOT / rel).read_text())
+    calls = [c for c in calls if c not in ("self", "reason")]  # the definitions, fail()
+    assert len(calls) >= 4, calls
+    assert {getattr(topics, c) for c in calls} <= set(topics.CONTROLLER_REASONS), calls

@@ -18,15 +18,14 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from aac_ros import topics
 from aac_ros.errors import UserError
 
 #: The rejection codes :func:`validate_goal` uses (``GoalRejected.reason``).
-REASONS = ("empty", "duplicate_joint", "unknown_joint", "missing_joint", "wrong_length",
-           "not_finite", "outside_limits", "bad_time", "horizon", "start_in_past",
-           "start_too_late")
+REASONS = topics.GOAL_REASONS
 
 #: The rejection codes of :func:`validate_state` (the state a goal would be planned from).
-STATE_REASONS = ("no_state", "state_not_finite", "clock_mismatch")
+STATE_REASONS = topics.STATE_REASONS
 
 #: :func:`validate_clock`: a joint-state stamp further than this from the planner's clock, s
 #: (sim time from a lockstep ``/clock`` starts at 0, wall time is ~1.8e9 s: hours apart).
@@ -250,7 +249,7 @@ def validate_clock(state_stamp: float, now: float, *, sim_time: bool,
 
 
 #: The extra rejection codes of a hand goal (:func:`hand_goal_posture`, the planner's frame check)
-HAND_REASONS = ("not_finite", "unknown_frame", "unreachable")
+HAND_REASONS = topics.HAND_REASONS
 
 
 def hand_goal_posture(model, target_xyz: Sequence[float], q_posture: np.ndarray,

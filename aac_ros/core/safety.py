@@ -41,19 +41,10 @@ import numpy as np
 
 from aac_ros.core import tick
 from aac_ros.core.policy import Policy, PolicyTracker
-
-# reason codes (README "Safety"; on /diagnostics as `fault` / `reason`)
-STATE_NOT_FINITE = "state_not_finite"
-STATE_OUT_OF_RANGE = "state_out_of_range"
-STATE_UNUSABLE = "state_unusable"
-STAMP_FROZEN = "stamp_frozen"
-STAMP_BACKWARDS = "stamp_backwards"
-STAMP_LEAP = "stamp_leap"
-CLOCK_RESTARTED = "clock_restarted"
-CLOCK_JUMPED = "clock_jumped"
-TORQUE_NOT_FINITE = "torque_not_finite"
-INTERNAL_ERROR = "internal_error"
-POLICY_REJECTED = "policy_rejected"
+# reason codes (README "Safety"; on /diagnostics as `fault` / `reason`): the contract's
+from aac_ros.topics import (CLOCK_JUMPED, CLOCK_RESTARTED, INTERNAL_ERROR, STAMP_BACKWARDS,
+                            STAMP_FROZEN, STAMP_LEAP, STATE_NOT_FINITE, STATE_OUT_OF_RANGE,
+                            TORQUE_NOT_FINITE)
 
 _STATE_REASONS = {tick.STATE_NOT_FINITE: (STATE_NOT_FINITE, "non-finite position or velocity"),
                   tick.STATE_POSITION_OUT_OF_RANGE: (STATE_OUT_OF_RANGE,

@@ -332,11 +332,9 @@ class Controller(Node):
         try:
             dec = self._decoder
             if not dec.decode(data) and not self._decode_slowly(data):
-                from aac_ros.core.safety import STATE_UNUSABLE
-
                 self.unanswered += 1
-                self.safe.fail(STATE_UNUSABLE, "a joint state without every joint of the arm, "
-                               "with arrays of the wrong length, or undecodable")
+                self.safe.fail(topics.STATE_UNUSABLE, "a joint state without every joint of "
+                               "the arm, with arrays of the wrong length, or undecodable")
                 return
             if self._parsed:
                 self._take_parsed()
@@ -364,10 +362,8 @@ class Controller(Node):
         except Exception as exc:  # noqa: BLE001 - never a dead node: fault, nothing sent
             if not self.context.ok():
                 return  # SIGINT/SIGTERM shut the context down during the publish
-            from aac_ros.core.safety import INTERNAL_ERROR
-
             self.unanswered += 1
-            self.safe.fail(INTERNAL_ERROR, f"{type(exc).__name__}: {exc}")
+            self.safe.fail(topics.INTERNAL_ERROR, f"{type(exc).__name__}: {exc}")
             return
         slot = self.ticks % RING
         self._compute_ns[slot] = t1 - t0
