@@ -50,16 +50,17 @@ def _number(data: dict, key: str, default, source: Path, positive: bool = False)
         return None
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) \
             or (positive and value <= 0):
-        raise UserError(f"{source}: '{key}' must be a {'positive ' if positive else ''}number, got {value!r}")
+        raise UserError(f"{source}: '{key}' must be a {'positive ' if positive else ''}number, "
+                        f"got {value!r}")
     return float(value)
 
 
 def plan_main(argv: Sequence[str] | None = None) -> int:
     """``aac-ros plan GOAL.yaml --out policy.npz``."""
-    from aac_ros.core import riccati
-    from aac_ros.core.aac_problem import ReachWeights, reach_problem
+    from aac_ros.core.aac_problem import ReachWeights
     from aac_ros.core.goal import parse_goals, validate_goal
     from aac_ros.core.model import ArmModel
+    from aac_ros.core.planning import plan_goal
 
     ap = argparse.ArgumentParser(prog="aac-ros plan", description="Solve one AAC goal offline.")
     ap.add_argument("goal", type=Path, help="goal YAML (format: aac-ros plan --help / README)")
@@ -95,11 +96,11 @@ def plan_main(argv: Sequence[str] | None = None) -> int:
         goal = validate_goal(names, positions, times, model_joint_names=model.joint_names,
                              lower=model.position_lower, upper=model.position_upper, now=0.0,
                              max_horizon=float("inf"), window=window, goal_id=specs[0].goal_id)
-        problem = reach_problem(goal.targets, goal.times, dt=dt, window=window,
-                                weights=weights, noise_c=noise_c, discount=discount)
+        plan = plan_goal(goal.targets, goal.times, goal.final_target, dt=dt, window=window,
+                         weights=weights, noise_c=noise_c, discount=discount)
     except ValueError as exc:
         raise UserError(f"{args.goal}: {exc}") from None
-    solution = riccati.solve(problem)
+    problem, solution = plan.problem, plan.solution
     x0 = np.concatenate([q0, np.zeros(model.n), np.zeros(model.n)])
     x_mean = solution.expected_trajectory(x0)
     args.out.parent.mkdir(parents=True, exist_ok=True)

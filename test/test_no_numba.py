@@ -6,9 +6,10 @@ everything must keep working when numba does not import. A child process blocks 
 meta-path finder that refuses it and its submodules, installed before ``aac_ros`` is
 imported) and runs, on a separable (reach) problem and on a coupled one (full ``p``):
 ``solve``, ``expected_trajectory``, ``retarget``, ``replan``, ``warm_up`` (0 s: nothing to
-compile), ``BackgroundWarmUp`` (finishes, no error) and the controller's ``PolicyTracker``
-ticks. This process computes the same with numba; the gains, feed-forward and trajectories
-agree to 1e-9 (relative to their size).
+compile), ``BackgroundWarmUp`` (finishes, no error), the controller's ``PolicyTracker`` ticks
+and :func:`~aac_ros.core.planning.plan_goal` (the planner's goal → policy). This process
+computes the same with numba; the gains, feed-forward and trajectories agree to 1e-9
+(relative to their size).
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ import pytest
 from aac_ros.core import riccati
 from aac_ros.core.aac_problem import AACProblem, reach_problem
 from aac_ros.core.hold import hold_gains
+from aac_ros.core.planning import plan_goal
 from aac_ros.core.policy import Policy, PolicyTracker
 from aac_ros.core.sweep_kernels import HAVE_NUMBA
 
@@ -38,7 +40,7 @@ TICKS = (0, 50, 333, 700, 899)
 CASES = textwrap.dedent('''
     import numpy as np
 
-    def cases(riccati, AACProblem, reach_problem, hold_gains, Policy, PolicyTracker):
+    def cases(riccati, AACProblem, reach_problem, hold_gains, Policy, PolicyTracker, plan_goal):
         targets = np.array(TARGETS)
         out = {}
         sep = reach_problem(targets, TIMES, dt=1e-3, window=0.1, noise_c=2.0)
@@ -74,6 +76,9 @@ CASES = textwrap.dedent('''
             q = 0.01 * k * np.array([1.0, -0.5, 0.3])
             u.append(np.array(tracker.acceleration(k * 1_000_000, q, -q)))
         out["tracker.u"] = np.array(u)
+        plan = plan_goal(targets, TIMES, targets[-1], dt=1e-3, window=0.1, noise_c=2.0,
+                         plan_id=3, start_ns=5)        # what the planner node runs per goal
+        out["plan_goal.w1"], out["plan_goal.w2"] = plan.policy.w1, plan.policy.w2
         return out
 ''').replace("TARGETS", repr(TARGETS.tolist())).replace("TIMES", repr(TIMES)).replace(
     "REPLAN_STEP", str(REPLAN_STEP)).replace("TICKS", repr(TICKS))
@@ -97,6 +102,7 @@ import numpy as np
 from aac_ros.core import riccati, sweep_kernels
 from aac_ros.core.aac_problem import AACProblem, reach_problem
 from aac_ros.core.hold import hold_gains
+from aac_ros.core.planning import plan_goal
 from aac_ros.core.policy import Policy, PolicyTracker
 
 assert not sweep_kernels.HAVE_NUMBA and "numba" not in sys.modules
@@ -113,7 +119,7 @@ except RuntimeError as exc:
 else:
     raise AssertionError("the coupled kernel ran without numba")
 CASES
-out = cases(riccati, AACProblem, reach_problem, hold_gains, Policy, PolicyTracker)
+out = cases(riccati, AACProblem, reach_problem, hold_gains, Policy, PolicyTracker, plan_goal)
 assert "numba" not in sys.modules
 np.savez(sys.argv[1], **out)
 '''.replace("CASES", CASES)
@@ -131,7 +137,8 @@ def test_planner_side_without_numba_equals_numba_path(tmp_path):
 
     ns: dict = {}
     exec(CASES, ns)
-    parent = ns["cases"](riccati, AACProblem, reach_problem, hold_gains, Policy, PolicyTracker)
+    parent = ns["cases"](riccati, AACProblem, reach_problem, hold_gains, Policy, PolicyTracker,
+                         plan_goal)
     assert sorted(child) == sorted(parent)
     for key, ref in parent.items():
         got = child[key]

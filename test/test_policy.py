@@ -143,3 +143,22 @@ def test_hold_regulator_converges_on_exact_plant():
         u = tr.acceleration(k * 1_000_000, q, v).copy()
         q, v = q + h * v + h * h / 2 * u, v + h * u
     np.testing.assert_allclose(q, target, atol=1e-4)
+
+
+def test_plan_goal_is_reach_problem_solve_and_policy():
+    """:func:`plan_goal` (planner node, ``aac-ros plan``, the study) is exactly the three steps."""
+    from aac_ros.core.aac_problem import ReachWeights
+    from aac_ros.core.planning import plan_goal
+
+    rng = np.random.default_rng(4)
+    targets = rng.uniform(-1, 1, (2, 3))
+    w = ReachWeights(p_angle=1e5, q=2.0)
+    for fast in (True, False):
+        plan = plan_goal(targets, [0.3, 0.6], targets[-1], dt=1e-3, window=0.1, weights=w,
+                         noise_c=1.5, discount=4.0, fast=fast, plan_id=9, start_ns=7_000_000_001)
+        pr = reach_problem(targets, [0.3, 0.6], dt=1e-3, window=0.1, weights=w, noise_c=1.5,
+                           discount=4.0)
+        sol = R.solve(pr, fast=fast)
+        pol = Policy.from_solution(sol, pr.y[:, :, 0], targets[-1], 9, 7_000_000_001)
+        assert np.array_equal(plan.policy.to_array("full"), pol.to_array("full"))
+        assert np.array_equal(plan.solution.s, sol.s) and np.array_equal(plan.problem.gate, pr.gate)

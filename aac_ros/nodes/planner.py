@@ -17,7 +17,8 @@ For each goal:
    planner's clock, else ``clock_mismatch`` — sim time against wall time, see
    ``use_sim_time``); times are rounded to the step ``dt``;
 2. solve the paper's reach problem backwards in time
-   (:func:`aac_ros.core.aac_problem.reach_problem` + :func:`~aac_ros.core.riccati.solve`): minimise
+   (:func:`aac_ros.core.planning.plan_goal`: the reach problem +
+   :func:`~aac_ros.core.riccati.solve`): minimise
    ``E Σ_k γ^k h [(x_k − y_k)' p_k (x_k − y_k) + u_k' q u_k]`` with
    ``x = [θ, θ̄, θ̇]``, ``p = diag(p_angle, p_integral, p_velocity)`` inside the task windows
    ``[t_i, t_i + task_window]`` and 0 in flight, ``q`` on accelerations, ``γ = exp(−h/λ)``;
@@ -536,19 +537,14 @@ class Planner(Node):
 
     def _solve(self, goal: Goal, plan_id: int, start_ns: int):
         """``(solution, policy, policy message)`` of a validated goal from the current state."""
-        from aac_ros.core.policy import Policy
-        from aac_ros.core.aac_problem import reach_problem
-        from aac_ros.core.riccati import solve
+        from aac_ros.core.planning import plan_goal
 
-        problem = reach_problem(goal.targets, goal.times, dt=self.dt, window=self.window,
-                                weights=self.weights, noise_c=self.noise_c,
-                                discount=self.discount)
         fast = self._kernels.ready
         self.last_solver = "numba" if fast else "numpy"
-        solution = solve(problem, fast=fast)
-        policy = Policy.from_solution(solution, problem.y[:, :, 0], goal.final_target,
-                                      plan_id, start_ns)
-        return solution, policy, self._policy_message(policy)
+        plan = plan_goal(goal.targets, goal.times, goal.final_target, dt=self.dt,
+                         window=self.window, weights=self.weights, noise_c=self.noise_c,
+                         discount=self.discount, fast=fast, plan_id=plan_id, start_ns=start_ns)
+        return plan.solution, plan.policy, self._policy_message(plan.policy)
 
     @staticmethod
     def _policy_message(policy) -> Float64MultiArray:
