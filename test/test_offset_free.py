@@ -14,15 +14,12 @@ import numpy as np
 import pytest
 
 from aac_ros.core import riccati as R
+from aac_ros.core.aac_problem import reach_problem, zoh_joint
+from aac_ros.core.hold import hold_gains
 from aac_ros.core.offset_free import (DisturbanceEstimator, OffsetFreeReplanner, disturbed_tail,
                                       replan_feedforward)
 from aac_ros.core.policy import Policy, PolicyTracker
 
-try:
-    from aac_ros.core.aac_problem import reach_problem, zoh_joint
-    from aac_ros.core.hold import hold_gains
-except ImportError:                                   # before riccati was split into modules
-    reach_problem, zoh_joint, hold_gains = R.reach_problem, R.zoh_joint, R.hold_gains
 
 DT = 1e-3
 TARGET = np.array([0.5, -0.3, 0.8])

@@ -728,8 +728,10 @@ class Study:
         """The feedback gains of AAC's plan in the task window (paper's weights, q scale 1):
         ``u_j = w1 − Kp θ_j − Ki θ̄_j − Kv θ̇_j`` with ``(Kp, Ki, Kv) = −w2_k[j, (j, n+j, 2n+j)]``
         at every window step of every move, per joint: median and 10/90 % over those steps;
-        beside them the steady-state regulator of the same weights (``hold_gains``, what the
-        controller holds with after a plan)."""
+        beside them the steady-state (infinite-horizon) regulator of the same weights and the
+        controller's holding regulator (``hold_gains`` with its own weights)."""
+        from aac_ros.core.hold import hold_gains
+
         n = self.model.n
         cols = {"Kp": 0, "Ki": n, "Kv": 2 * n}
         per: dict[str, list[np.ndarray]] = {k: [] for k in cols}
@@ -743,10 +745,6 @@ class Study:
         for stat, f in (("median", np.median), ("p10", lambda a, axis: np.percentile(a, 10, axis)),
                         ("p90", lambda a, axis: np.percentile(a, 90, axis))):
             out[stat] = {name: f(np.concatenate(v), axis=0).tolist() for name, v in per.items()}
-        try:
-            from aac_ros.core.hold import hold_gains
-        except ImportError:                      # before riccati was split into modules
-            from aac_ros.core.riccati import hold_gains
         out["steady_state_same_weights"] = dict(zip(("Kp", "Ki", "Kv"), map(float, hold_K)))
         out["holding_regulator"] = dict(zip(("Kp", "Ki", "Kv"),
                                             map(float, hold_gains(self.s.dt))))

@@ -79,22 +79,18 @@ class ReplanFactory:
         self._cache: dict[str, tuple] = {}
 
     def _plan(self, move: Any) -> tuple:
-        from aac_ros.core import riccati
-        try:
-            from aac_ros.core.aac_problem import ReachWeights, reach_problem
-        except ImportError:                      # before riccati was split into modules
-            ReachWeights, reach_problem = riccati.ReachWeights, riccati.reach_problem
+        from aac_ros.core.aac_problem import ReachWeights
+        from aac_ros.core.planning import plan_goal
 
         s = self.runner.s
         policy, hold_K = self.runner.aac_policy(move)
         weights = ReachWeights(**{key: s.aac[key] for key in
                                   ("p_angle", "p_integral", "p_velocity", "q")})
-        problem = reach_problem(move.q_end[None, :], [move.flight], dt=s.dt, window=s.window,
-                                weights=weights)
-        solution = riccati.solve(problem)
-        if not np.array_equal(solution.w1, policy.w1):
+        plan = plan_goal(move.q_end[None, :], [move.flight], move.q_end, dt=s.dt,
+                         window=s.window, weights=weights)
+        if not np.array_equal(plan.policy.w1, policy.w1):
             raise RuntimeError(f"{move.name}: the rebuilt AAC problem is not the plan's")
-        return problem, solution, policy, hold_K
+        return plan.problem, plan.solution, policy, hold_K
 
     def __call__(self, move: Any) -> Any:
         from aac_ros.core.offset_free import OffsetFreeReplanner
