@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
+from aac_ros import topics
 from aac_ros.errors import UserError
 from aac_ros.paths import config_path
 from aac_ros.procs import NodeGroup, node_command  # noqa: F401 - node_command: re-exported
@@ -259,7 +260,7 @@ class _Recorder:
 
     @classmethod
     def from_bag(cls, bag_dir: Path, joint_names: Sequence[str],
-                 topic: str = "/joint_states") -> "_Recorder":
+                 topic: str = topics.JOINT_STATES) -> "_Recorder":
         """Every joint state recorded in the bag (deserialised with rclpy)."""
         from rclpy.serialization import deserialize_message
         from sensor_msgs.msg import JointState
@@ -502,7 +503,7 @@ def _run_demo(stack: Stack, specs, ns, stop: _Stop, moves: list[tuple]) -> int:
         # Let the recorder catch up: its diagnostics count the joint states written so far.
         last_tick = int(client.state_ns // int(round(dt * 1e9)))
         caught_up = client.wait_until(lambda: stop.requested or int(
-            client.latest_status.get("recorder: bag", {}).get("count /joint_states", -1))
+            client.latest_status.get(topics.DIAG_RECORDER_BAG, {}).get("count /joint_states", -1))
             >= last_tick, 20.0)
         if not caught_up:
             print("aac-ros demo: the recorder did not catch up in 20 s; the summary may lack "

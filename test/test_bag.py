@@ -23,6 +23,7 @@ from aac_ros.bag import schema
 from aac_ros.bag.cli import info_main, main as bag_main, repair_main
 from aac_ros.bag.writer import header_stamp_ns
 from aac_ros.errors import UserError
+from aac_ros.topics import COMMANDS, JOINT_STATES, POLICY
 
 JAZZY = get_typestore(Stores.ROS2_JAZZY)
 JS = "sensor_msgs/msg/JointState"
@@ -58,21 +59,21 @@ def make_bag(path: Path, n: int = 300, chunk_size: int = 4096) -> list[tuple[str
     """Write a bag of n JointStates (1 kHz log times) + an array every 10th + one latched."""
     written: list[tuple[str, bytes, int]] = []
     with BagWriter(path, chunk_size=chunk_size) as w:
-        w.add_topic("/joint_states", JS, QOS_RELIABLE)
-        w.add_topic("/aac/policy", FMA, QOS_LATCHED)
-        w.add_topic("/effort_controller/commands", "std_msgs/Float64MultiArray")
+        w.add_topic(JOINT_STATES, JS, QOS_RELIABLE)
+        w.add_topic(POLICY, FMA, QOS_LATCHED)
+        w.add_topic(COMMANDS, "std_msgs/Float64MultiArray")
         data = array_cdr([1.0, 2.0, 3.0])
-        w.write("/aac/policy", data, 5_000_000_000)
-        written.append(("/aac/policy", data, 5_000_000_000))
+        w.write(POLICY, data, 5_000_000_000)
+        written.append((POLICY, data, 5_000_000_000))
         for i in range(n):
             t = 5_000_000_000 + 1_000_000 * (i + 1)
             data = joint_state_cdr(i)
-            w.write("/joint_states", data, t)
-            written.append(("/joint_states", data, t))
+            w.write(JOINT_STATES, data, t)
+            written.append((JOINT_STATES, data, t))
             if i % 10 == 0:
                 data = array_cdr([float(i), -float(i)])
-                w.write("/effort_controller/commands", data, t)
-                written.append(("/effort_controller/commands", data, t))
+                w.write(COMMANDS, data, t)
+                written.append((COMMANDS, data, t))
     return written
 
 
@@ -142,13 +143,13 @@ def test_writer_roundtrip_rosbags_and_mcap(tmp_path: Path) -> None:
     with Reader(bag) as reader:
         conns = {c.topic: c for c in reader.connections}
         assert {c.topic: c.msgcount for c in reader.connections} == {
-            "/joint_states": 300, "/aac/policy": 1, "/effort_controller/commands": 30}
+            JOINT_STATES: 300, POLICY: 1, COMMANDS: 30}
         for conn in reader.connections:
             store.register(get_types_from_msg(conn.msgdef.data, conn.msgtype))
-        qos = conns["/aac/policy"].ext.offered_qos_profiles
+        qos = conns[POLICY].ext.offered_qos_profiles
         assert qos[0].durability.name == "TRANSIENT_LOCAL" and qos[0].depth == 1
         positions = [store.deserialize_cdr(d, JS).position[1]
-                     for c, _, d in reader.messages(connections=[conns["/joint_states"]])]
+                     for c, _, d in reader.messages(connections=[conns[JOINT_STATES]])]
     assert positions == [-0.5 * i for i in range(300)]
     # the mcap library's reader: profile, encodings, times
     with open(bag / "bag_0.mcap", "rb") as f:
@@ -160,7 +161,7 @@ def test_writer_roundtrip_rosbags_and_mcap(tmp_path: Path) -> None:
         assert summary.statistics.message_count == len(written)
         assert len(summary.chunk_indexes) > 3  # small chunks: many of them
         msgs = [(c.topic, m) for _, c, m in reader.iter_messages()]
-    js = [m for t, m in msgs if t == "/joint_states"]
+    js = [m for t, m in msgs if t == JOINT_STATES]
     assert [m.publish_time for m in js] == [header_stamp_ns(joint_state_cdr(i))
                                             for i in range(300)]
     assert [m.log_time for m in js] == [5_000_000_000 + 1_000_000 * (i + 1) for i in range(300)]
@@ -178,23 +179,23 @@ def test_metadata_yaml_fields(tmp_path: Path) -> None:
     assert info["files"][0]["message_count"] == len(written)
     assert info["compression_format"] == "" and info["compression_mode"] == ""
     topics = {t["topic_metadata"]["name"]: t for t in info["topics_with_message_count"]}
-    tm = topics["/joint_states"]["topic_metadata"]
+    tm = topics[JOINT_STATES]["topic_metadata"]
     assert tm["type"] == JS and tm["serialization_format"] == "cdr"
     assert isinstance(tm["offered_qos_profiles"], str)  # rosbag2 stores a YAML string
     assert yaml.safe_load(tm["offered_qos_profiles"])[0]["reliability"] == "reliable"
     assert tm["type_description_hash"] == JAZZY.hash_rihs01(JS)
-    assert topics["/effort_controller/commands"]["message_count"] == 5
+    assert topics[COMMANDS]["message_count"] == 5
 
 
 def test_metadata_exists_while_recording_and_chunks_hit_disk(tmp_path: Path) -> None:
     bag = tmp_path / "live"
     w = BagWriter(bag, chunk_size=2048)
-    w.add_topic("/joint_states", JS, QOS_RELIABLE)
+    w.add_topic(JOINT_STATES, JS, QOS_RELIABLE)
     assert (bag / "metadata.yaml").is_file()  # a killed recorder still leaves one
     record = len(joint_state_cdr(0)) + RECORD_OVERHEAD
     n = 400
     for i in range(n):
-        w.write("/joint_states", joint_state_cdr(i), 1_000 + i)
+        w.write(JOINT_STATES, joint_state_cdr(i), 1_000 + i)
     # copy the file as it is on disk now, as if the process had been killed
     killed = tmp_path / "killed"
     shutil.copytree(bag, killed)
@@ -245,7 +246,7 @@ def test_repair_truncations_recover_a_prefix(tmp_path: Path) -> None:
         assert info["message_count"] == len(got)
         assert sum(t["message_count"] for t in info["topics_with_message_count"]) == len(got)
         assert {t["topic_metadata"]["name"] for t in info["topics_with_message_count"]} == {
-            "/joint_states", "/aac/policy", "/effort_controller/commands"}
+            JOINT_STATES, POLICY, COMMANDS}
         # a second repair finds an intact file and does not touch it
         before = mcap.read_bytes()
         again = repair(bad)
@@ -305,7 +306,7 @@ def test_cli_info_and_repair_processes(tmp_path: Path, ros_env: dict[str, str],
     ok = subprocess.run(cmd + ["info", str(bag)], env=ros_env, capture_output=True, text=True,
                         timeout=60)
     assert ok.returncode == 0 and f"Messages:          {len(written)}" in ok.stdout
-    assert "/joint_states" in ok.stdout and "40 msgs" in ok.stdout
+    assert JOINT_STATES in ok.stdout and "40 msgs" in ok.stdout
     truncated = tmp_path / "trunc"
     shutil.copytree(bag, truncated)
     mcap = truncated / "bag_0.mcap"
@@ -343,8 +344,8 @@ def test_losses_in_metadata_printed_by_info_and_stack(
 
     with BagWriter(tmp_path / "b", custom_data={
             LOST_KEY: '{"/joint_states": 3, "/clock": 0}'}) as w:
-        w.add_topic("/joint_states", JS, QOS_RELIABLE)
-        w.write("/joint_states", joint_state_cdr(0), 1)
+        w.add_topic(JOINT_STATES, JS, QOS_RELIABLE)
+        w.write(JOINT_STATES, joint_state_cdr(0), 1)
     assert "Known lost:        3 (/joint_states: 3)" in format_info(open_bag(tmp_path / "b"))
     report_losses("aac-ros up", tmp_path / "b")
     assert ("aac-ros up: recorder: messages known lost: 3 (/joint_states: 3)"

@@ -18,6 +18,7 @@ from mcap.reader import make_reader
 
 from aac_ros.bag import BagWriter, read_messages
 from aac_ros.errors import UserError
+from aac_ros.topics import JOINT_STATES
 from test_bag import JS, QOS_RELIABLE, joint_state_cdr, make_bag, rosbags_read
 from test_recorder_replay import FLOOD, _start, _stop, _wait_line
 
@@ -59,11 +60,11 @@ def _one_line(res: subprocess.CompletedProcess[str], *needles: str) -> None:
 def test_writer_full_disk_ends_bag_at_last_complete_chunk(tiny_disk: Path) -> None:
     bag = tiny_disk / "bag"
     w = BagWriter(bag, chunk_size=4096)
-    w.add_topic("/joint_states", JS, QOS_RELIABLE)
+    w.add_topic(JOINT_STATES, JS, QOS_RELIABLE)
     written = 0
     with pytest.raises(UserError) as err:
         for i in range(100_000):
-            w.write("/joint_states", joint_state_cdr(i), 1_000 + i)
+            w.write(JOINT_STATES, joint_state_cdr(i), 1_000 + i)
             written += 1
     text = str(err.value)
     assert "No space left on device" in text and "\n" not in text

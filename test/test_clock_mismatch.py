@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from aac_ros.core.goal import CLOCK_MISMATCH_S, GoalRejected, validate_clock
+from aac_ros.topics import CLOCK
 from ros_harness import Stack, goal_ack, model, reason_of
 
 M = model()
@@ -55,7 +56,7 @@ def test_lockstep_sim_with_wall_time_planner_rejects_clock_mismatch(tmp_path):
         assert ack.values.get("result") == "rejected" and "use_sim_time" in ack.message, ack
         warn = time_source_warning(stack, "planner", "clock_without_sim_time")
         assert warn is not None, stack.logs()
-        assert warn.level == 1 and "use_sim_time" in warn.message and "/clock" in warn.message
+        assert warn.level == 1 and "use_sim_time" in warn.message and CLOCK in warn.message
         # once: a later diagnostics period does not repeat it
         stack.probe.wait_for(lambda: False, 2.5)
         with stack.probe.lock:
@@ -85,6 +86,6 @@ def test_sim_time_without_clock_warns_in_planner_and_controller(tmp_path):
         for node in ("planner", "controller"):
             warn = time_source_warning(stack, node, "sim_time_without_clock")
             assert warn is not None, f"no warning from {node}\n{stack.logs()}"
-            assert "use_sim_time" in warn.message and "/clock" in warn.message, warn
+            assert "use_sim_time" in warn.message and CLOCK in warn.message, warn
     finally:
         stack.close()

@@ -16,6 +16,8 @@ import pytest
 
 from ros_harness import Stack, current_position, goal_ack, is_rejection, model, wait_until_still
 
+from aac_ros.topics import DIAG_CONTROLLER, JOINT_STATES, POLICY
+
 MS = 1_000_000
 
 
@@ -44,7 +46,7 @@ class Peer:
         js.name = list(m.joint_names)
         js.position = js.velocity = js.effort = [0.0] * m.n
         self._js = JointStateEncoder(js)
-        self.state_pub = self.node.create_publisher(JointState, "/joint_states", STATE_QOS)
+        self.state_pub = self.node.create_publisher(JointState, JOINT_STATES, STATE_QOS)
         self._Float64MultiArray = Float64MultiArray
         self._latched = LATCHED_QOS
         self.policy_pubs = []
@@ -64,7 +66,7 @@ class Peer:
         msg.data = [0.0] * data.size
         raw = bytearray(serialize_message(msg))
         raw[len(raw) - 8 * data.size:] = np.asarray(data, "<f8").tobytes()
-        pub = self.node.create_publisher(self._Float64MultiArray, "/aac/policy", self._latched)
+        pub = self.node.create_publisher(self._Float64MultiArray, POLICY, self._latched)
         self.policy_pubs.append(pub)
         deadline = time.monotonic() + 60
         while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
@@ -81,12 +83,12 @@ class Peer:
 def _faults(probe) -> int:
     """The controller's fault count in its newest status (0 before any)."""
     with probe.lock:
-        items = [st for st in probe.statuses if st.name == "aac_ros/controller"]
+        items = [st for st in probe.statuses if st.name == DIAG_CONTROLLER]
     return int(items[-1].values.get("faults", 0)) if items else 0
 
 
 def controller_status(probe, pred, timeout=120.0, since=0.0):
-    return probe.wait_status(lambda s: s.name == "aac_ros/controller" and pred(s), timeout, since)
+    return probe.wait_status(lambda s: s.name == DIAG_CONTROLLER and pred(s), timeout, since)
 
 
 def assert_invariant(probe, m, scale: float = 1.0) -> None:

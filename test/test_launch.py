@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+from aac_ros.topics import DIAGNOSTICS
+
 ROOT = Path(__file__).resolve().parents[1]
 LAUNCH_FILE = ROOT / "launch" / "aac.launch.py"
 
@@ -82,7 +84,7 @@ def test_node_specs_follow_the_arguments(tmp_path):
     for s in specs:
         assert s["namespace"] == "/arm2"
         assert dict(s["remappings"]) == {t: "/arm2" + t for t in STACK_TOPICS}
-    assert specs[-1]["parameters"][-1]["topics"] == ["/arm2/.*", "/diagnostics", "/rosout"]
+    assert specs[-1]["parameters"][-1]["topics"] == ["/arm2/.*", DIAGNOSTICS, "/rosout"]
     for bad in ({"mode": "fast"}, {"nodes": "sim_arm,gripper"}, {"use_sim_time": "maybe"},
                 {"namespace": "9lives"}):
         with pytest.raises(ValueError) as exc:

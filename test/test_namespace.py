@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from aac_ros.topics import namespace_remaps, normalize_namespace
+from aac_ros.topics import CLOCK, DIAGNOSTICS, GOAL, JOINT_STATES
 from ros_harness import run_cli
 from test_recorder_replay import _rosbags
 
@@ -27,8 +28,8 @@ def test_namespace_remaps_move_every_stack_topic():
     args = namespace_remaps("arm2/")
     pairs = dict(a.split(":=") for a in args[1::2])
     assert pairs["__ns"] == "/arm2"
-    assert pairs["/joint_states"] == "/arm2/joint_states" and pairs["/clock"] == "/arm2/clock"
-    assert "/diagnostics" not in pairs          # shared by every stack
+    assert pairs[JOINT_STATES] == "/arm2/joint_states" and pairs[CLOCK] == "/arm2/clock"
+    assert DIAGNOSTICS not in pairs          # shared by every stack
     assert namespace_remaps("") == [] and normalize_namespace("/a/b/") == "/a/b"
     with pytest.raises(ValueError):
         normalize_namespace("2arm")
@@ -79,10 +80,10 @@ def test_two_stacks_one_domain_one_namespaced(ros_env, python, tmp_path):
     assert {"/arm2/joint_states", "/arm2/clock", "/arm2/aac/goal", "/arm2/aac/policy",
             "/arm2/effort_controller/commands"} <= set(bag2), sorted(bag2)
     assert not {t for t in bag2 if t.startswith("/") and not t.startswith("/arm2/")
-                and t not in ("/diagnostics", "/rosout")}, sorted(bag2)
+                and t not in (DIAGNOSTICS, "/rosout")}, sorted(bag2)
     q2 = np.array([m.position[ELBOW] for m in bag2["/arm2/joint_states"]])
     assert abs(q2[-1] - 1.0) < 2e-3, q2[-1]   # arm2 reached its goal
     root_bag = _rosbags(tmp_path / "root" / "bag")
-    q1 = np.array([m.position[ELBOW] for m in root_bag["/joint_states"]])
+    q1 = np.array([m.position[ELBOW] for m in root_bag[JOINT_STATES]])
     assert np.ptp(q1) < 1e-3, "the root stack's arm moved on arm2's goal"
-    assert "/aac/goal" not in root_bag or not root_bag["/aac/goal"]
+    assert GOAL not in root_bag or not root_bag[GOAL]

@@ -13,6 +13,8 @@ from pathlib import Path
 
 from ros_harness import NodeProcess, assert_one_line_error, stop_all
 
+from aac_ros.topics import JOINT_STATES, POLICY
+
 
 def _second(exe: str, tmp_path: Path, env: dict[str, str], label: str,
             **params: object) -> NodeProcess:
@@ -44,7 +46,7 @@ def test_second_sim_is_refused_remapped_one_runs(tmp_path: Path, ros_env: dict[s
         assert _wait_exit(second) != 0
         err = second.stderr()
         assert_one_line_error(err, "another sim_arm", "ROS_DOMAIN_ID=", "/sim_arm",
-                              "/joint_states")
+                              JOINT_STATES)
         assert first.alive()
         # the same node on its own topic runs beside it
         third = _second("sim_arm", tmp_path, ros_env, "sim3", mode="realtime",
@@ -66,7 +68,7 @@ def test_second_planner_is_refused(tmp_path: Path, ros_env: dict[str, str]):
         second = _second("planner", tmp_path, ros_env, "planner2", use_sim_time=False)
         procs.append(second)
         assert _wait_exit(second) != 0
-        assert_one_line_error(second.stderr(), "another planner", "/aac/policy")
+        assert_one_line_error(second.stderr(), "another planner", POLICY)
         assert first.alive()
     finally:
         stop_all(procs)

@@ -22,6 +22,7 @@ from rclpy.parameter import Parameter, parameter_value_to_python
 
 from aac_ros.nodes.common import USE_SIM_TIME_REASON, declare, positive, set_attribute
 from aac_ros.errors import UserError
+from aac_ros.topics import DIAGNOSTICS, DIAG_SIM_ARM
 from ros_harness import Stack, goal_ack, model, reason_of
 
 # ---------------------------------------------------------------------------------------------
@@ -186,7 +187,7 @@ def stack(tmp_path_factory):
     # the probe answers every state (stand-in controller), paced: sim time advances
     s = Stack(out, nodes=("sim_arm", "planner", "recorder"),
               params={"sim_arm": {"lockstep_max_rate": 200.0},
-                      "recorder": {"topics": ["/diagnostics"]}},
+                      "recorder": {"topics": [DIAGNOSTICS]}},
               probe_kw={"answer": True, "commands": False, "policies": False})
     client = None
     try:
@@ -291,7 +292,7 @@ def test_sim_pacing_change_takes_effect(stack):
         since = time.perf_counter()  # the probe's receive times (Status.wall)
         rates = []
         for _ in range(2):  # the first report after the change may still include fast ticks
-            st = s.probe.wait_status(lambda st: st.name == "aac_ros/sim_arm", 30.0, since)
+            st = s.probe.wait_status(lambda st: st.name == DIAG_SIM_ARM, 30.0, since)
             assert st is not None, s.logs()
             since = st.wall + 1e-6
             rates.append(float(st.values["rate_hz"]))

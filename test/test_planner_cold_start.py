@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from aac_ros.core.policy import HEADER_FIXED
+from aac_ros.topics import DIAG_PLANNER, JOINT_STATES
 from ros_harness import Stack, goal_ack, model
 
 
@@ -24,7 +25,7 @@ M = model()
 NAMES = list(M.joint_names)
 LO, HI = np.asarray(M.position_lower), np.asarray(M.position_upper)
 START = LO + 0.5 * (HI - LO)
-GOAL = [list(LO + 0.3 * (HI - LO)), list(LO + 0.6 * (HI - LO))]
+GOAL_POSITIONS = [list(LO + 0.3 * (HI - LO)), list(LO + 0.6 * (HI - LO))]
 TIMES = [0.6, 1.2]
 READY_LOG = "planning kernels ready after"
 #: How long the background compile may take on a loaded machine (not a requirement: the test
@@ -42,7 +43,7 @@ class StatePublisher:
 
         self._JointState = JointState
         self._node = node
-        self._pub = node.create_publisher(JointState, "/joint_states", STATE_QOS)
+        self._pub = node.create_publisher(JointState, JOINT_STATES, STATE_QOS)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -102,7 +103,7 @@ def test_first_goal_is_planned_while_the_kernels_compile(cold_planner):
     log = s["planner"].stderr()
     assert "planning kernels compiling in the background (numpy sweep until ready)" in log
 
-    since = probe.send_goal(NAMES, GOAL, TIMES, goal_id="cold")
+    since = probe.send_goal(NAMES, GOAL_POSITIONS, TIMES, goal_id="cold")
     ack = goal_ack(probe, "cold", timeout=60, since=since)
     log_at_ack = s["planner"].stderr()
     assert ack is not None, s.logs()
@@ -113,11 +114,11 @@ def test_first_goal_is_planned_while_the_kernels_compile(cold_planner):
 
     # the kernels finish in the background; then the same goal from the same state
     assert probe.wait_for(lambda: READY_LOG in s["planner"].stderr(), COMPILE_TIMEOUT_S), s.logs()
-    assert probe.wait_status(lambda st: st.name == "aac_ros/planner"
+    assert probe.wait_status(lambda st: st.name == DIAG_PLANNER
                              and st.values.get("kernels_ready") == "True", 10,
                              since=time.perf_counter()), s.logs()
     assert any(s.cache.rglob("*.nbi")), "the kernels were not cached in NUMBA_CACHE_DIR"
-    since = probe.send_goal(NAMES, GOAL, TIMES, goal_id="warm")
+    since = probe.send_goal(NAMES, GOAL_POSITIONS, TIMES, goal_id="warm")
     ack2 = goal_ack(probe, "warm", timeout=60, since=since)
     assert ack2 is not None and ack2.values.get("result") == "accepted", s.logs()
     assert ack2.values.get("solver") == "numba", ack2

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from aac_ros.core.policy import Policy
+from aac_ros.topics import CLOCK, DIAG_CONTROLLER, GOAL_ACK, GOAL_POINT, JOINT_STATES, PLAN, POLICY
 from ros_harness import (Stack, goal_ack, is_rejection, model, policies_since,
                          reason_of)
 
@@ -38,7 +39,7 @@ def acks(probe) -> dict[str, list]:
     out: dict[str, list] = {}
     with probe.lock:
         for s in probe.statuses:
-            if s.name == "aac_ros/planner/goal":
+            if s.name == GOAL_ACK:
                 out.setdefault(s.values.get("goal_id", ""), []).append(s)
     return out
 
@@ -75,7 +76,7 @@ class TestLockstep:
         assert ack is not None and not is_rejection(ack), (ack, stack.logs())
         plan_id = ack.values["plan_id"]
         # the controller tracks it
-        tracking = probe.wait_status(lambda s: s.name == "aac_ros/controller"
+        tracking = probe.wait_status(lambda s: s.name == DIAG_CONTROLLER
                                      and s.values.get("plan_id") == plan_id
                                      and s.values.get("state") == "tracking", 30, since)
         assert tracking is not None, stack.logs()
@@ -89,7 +90,7 @@ class TestLockstep:
         assert is_rejection(bad) and reason_of(bad) == "start_too_late", bad
         assert bad.values["result"] == "rejected" and "max_start_delay" in bad.message
         # the controller still tracks the first plan after the rejection ...
-        after = probe.wait_status(lambda s: s.name == "aac_ros/controller"
+        after = probe.wait_status(lambda s: s.name == DIAG_CONTROLLER
                                   and s.wall > bad.wall, 30, bad.wall)
         assert after is not None
         assert after.values["plan_id"] == plan_id and after.values["state"] == "tracking", after
@@ -162,8 +163,8 @@ class FakeRobot:
         from aac_ros.nodes.common import STATE_PUB_QOS, STATE_QOS
 
         self._Clock, self._JointState = Clock, JointState
-        self._state_pub = node.create_publisher(JointState, "/joint_states", STATE_QOS)
-        self._clock_pub = node.create_publisher(Clock, "/clock", STATE_PUB_QOS)
+        self._state_pub = node.create_publisher(JointState, JOINT_STATES, STATE_QOS)
+        self._clock_pub = node.create_publisher(Clock, CLOCK, STATE_PUB_QOS)
         self.lock = threading.Lock()
         self.q = np.array(target(0.5))
         self.v = np.zeros(len(NAMES))
@@ -217,7 +218,7 @@ def rig(tmp_path_factory):
     s = Stack(tmp_path_factory.mktemp("safety_planner"), nodes=("planner",),
               probe_kw={"joint_states": False, "commands": False, "plans": True})
     s.robot = FakeRobot(s.probe.node, start_s=100.0)
-    s.point_pub = s.probe.node.create_publisher(PointStamped, "/aac/goal_point", GOAL_QOS)
+    s.point_pub = s.probe.node.create_publisher(PointStamped, GOAL_POINT, GOAL_QOS)
     s.hand_goals = 0
     planner_ready(s, s.robot)
     try:
@@ -305,9 +306,9 @@ class TestPlannerAlone:
         got: list = []
         plans: list = []
         node = probe.node
-        node.create_subscription(Float64MultiArray, "/aac/policy",
+        node.create_subscription(Float64MultiArray, POLICY,
                                  lambda m: got.append(np.asarray(m.data, float)), LATCHED_QOS)
-        node.create_subscription(JointTrajectory, "/aac/plan", plans.append, LATCHED_QOS)
+        node.create_subscription(JointTrajectory, PLAN, plans.append, LATCHED_QOS)
         assert probe.wait_for(lambda: got and plans, 20), "no latched policy/plan received"
         cancel = Policy.from_array(got[-1])
         assert cancel.is_cancel and cancel.steps == 0 and len(got) == 1

@@ -23,6 +23,7 @@ import numpy as np
 import yaml
 
 from aac_ros.bag.writer import LOST_KEY, LOST_TOTAL_KEY
+from aac_ros.topics import COMMANDS, JOINT_STATES
 from ros_harness import Stack
 from test_recorder_replay import _rosbags
 
@@ -67,8 +68,8 @@ def _finish(stack: Stack) -> None:
 def _bag_states(bag: Path) -> tuple[np.ndarray, list[int], dict]:
     msgs = _rosbags(bag)
     stamps = np.array([m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
-                       for m in msgs["/joint_states"]], dtype=np.int64)
-    keys = [int(m.layout.data_offset) for m in msgs["/effort_controller/commands"]]
+                       for m in msgs[JOINT_STATES]], dtype=np.int64)
+    keys = [int(m.layout.data_offset) for m in msgs[COMMANDS]]
     meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     return stamps, keys, meta
 
@@ -105,7 +106,7 @@ def test_frozen_recorder_slows_the_loop_and_loses_nothing(tmp_path: Path,
     assert not missing, f"{len(missing)} commands missing"
     custom = meta["custom_data"]
     assert int(custom[LOST_TOTAL_KEY]) == 0, custom
-    assert json.loads(custom[LOST_KEY]).get("/joint_states") == 0
+    assert json.loads(custom[LOST_KEY]).get(JOINT_STATES) == 0
 
 
 def test_recorder_frozen_too_long_is_left_behind_and_counts_the_loss(
@@ -127,4 +128,4 @@ def test_recorder_frozen_too_long_is_left_behind_and_counts_the_loss(
     gaps = np.diff(unique) // DT_NS - 1
     missing = int(gaps.sum())  # > 0 when the sim ran further than the DDS histories reach
     lost = json.loads(meta["custom_data"][LOST_KEY])
-    assert lost["/joint_states"] == missing, (lost, missing)
+    assert lost[JOINT_STATES] == missing, (lost, missing)

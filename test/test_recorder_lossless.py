@@ -28,6 +28,8 @@ from rosbags.rosbag2 import Reader
 from aac_ros.bag import format_info, open_bag
 from aac_ros.bag.writer import LOST_KEY, LOST_TOTAL_KEY
 from aac_ros.nodes.recorder import PeriodGaps
+from aac_ros.topics import (CLOCK, COMMANDS, DIAGNOSTICS, DIAG_RECORDER_BAG, GOAL, GOAL_POINT,
+                            JOINT_STATES, PLAN, POLICY)
 from test_recorder_replay import _rosbags, _start, _stop, _wait_line
 
 PUBLISHER = textwrap.dedent('''
@@ -223,17 +225,17 @@ def test_contract_topics_subscribed_at_startup_one_shot_recorded(
     # no graph poll after start-up: only the start-up subscriptions can record the goal
     rec = _recorder(python, bag, ros_env, "poll_period:=1000.0", "exclude:=['/aac/plan']")
     try:
-        assert graph.wait(lambda: graph.recorder_subs("/aac/goal_point")), rec.stderr
+        assert graph.wait(lambda: graph.recorder_subs(GOAL_POINT)), rec.stderr
         # the QoS of the stack: latched policy, reliable volatile states
-        policy = graph.recorder_subs("/aac/policy")[0].qos_profile
+        policy = graph.recorder_subs(POLICY)[0].qos_profile
         assert policy.durability.name == "TRANSIENT_LOCAL" and policy.reliability.name == "RELIABLE"
-        states = graph.recorder_subs("/joint_states")[0].qos_profile
+        states = graph.recorder_subs(JOINT_STATES)[0].qos_profile
         assert states.durability.name == "VOLATILE" and states.reliability.name == "RELIABLE"
-        for topic in ("/joint_states", "/effort_controller/commands", "/clock", "/aac/goal",
-                      "/aac/policy", "/diagnostics"):
+        for topic in (JOINT_STATES, COMMANDS, CLOCK, GOAL,
+                      POLICY, DIAGNOSTICS):
             assert graph.recorder_subs(topic), topic
-        assert not graph.recorder_subs("/aac/plan")  # excluded
-        assert not graph.node.get_publishers_info_by_topic("/aac/goal_point")
+        assert not graph.recorder_subs(PLAN)  # excluded
+        assert not graph.node.get_publishers_info_by_topic(GOAL_POINT)
         script = tmp_path / "one_shot.py"
         script.write_text(ONE_SHOT_POINT)
         shot = subprocess.run([python, str(script)], env=ros_env, capture_output=True,
@@ -243,12 +245,12 @@ def test_contract_topics_subscribed_at_startup_one_shot_recorded(
     finally:
         _stop(rec)
     msgs = _rosbags(bag)
-    points = msgs["/aac/goal_point"]
+    points = msgs[GOAL_POINT]
     assert len(points) == 1
     assert points[0].header.frame_id == "one-shot"
     assert (points[0].point.x, points[0].point.y, points[0].point.z) == (0.25, -0.5, 0.125)
     with Reader(bag) as reader:  # topics without any publisher are not in the bag
-        assert "/aac/goal" not in {c.topic for c in reader.connections}
+        assert GOAL not in {c.topic for c in reader.connections}
 
 
 # -- 2. send_goal waits for the recorder ---------------------------------------------------------
@@ -260,8 +262,8 @@ def test_send_goal_waits_for_the_recorder(tmp_path: Path, ros_env: dict[str, str
     planner = _start([python, str(script)], ros_env)
     rec = _recorder(python, bag, ros_env)
     try:
-        assert graph.wait(lambda: graph.recorder_subs("/aac/goal_point")
-                          and graph.node.get_publishers_info_by_topic("/aac/policy"))
+        assert graph.wait(lambda: graph.recorder_subs(GOAL_POINT)
+                          and graph.node.get_publishers_info_by_topic(POLICY))
         send = [python, "-m", "aac_ros.cli", "run", "send_goal", "--timeout", "30"]
         point = subprocess.run(send + ["--point", "0.3,-0.1,-0.2"], env=ros_env,
                                capture_output=True, text=True, timeout=120)
@@ -277,9 +279,9 @@ def test_send_goal_waits_for_the_recorder(tmp_path: Path, ros_env: dict[str, str
         planner.send_signal(signal.SIGINT)
         _stop(planner)
     msgs = _rosbags(bag)
-    assert [(p.point.x, p.point.y, p.point.z) for p in msgs["/aac/goal_point"]] == [
+    assert [(p.point.x, p.point.y, p.point.z) for p in msgs[GOAL_POINT]] == [
         (0.3, -0.1, -0.2)]
-    goals = msgs["/aac/goal"]
+    goals = msgs[GOAL]
     assert [g.header.frame_id for g in goals] == ["bag-goal"]
     assert goals[0].joint_names == ["elbow_flexion"]
     assert goals[0].points[0].positions.tolist() == [0.8]
@@ -379,7 +381,7 @@ def test_stamp_gaps_reported_on_diagnostics_and_in_metadata(
     script.write_text(STAMPED)
     rec = _recorder(python, bag, ros_env, "topics:=['/joint_states', '/diagnostics']")
     try:
-        assert graph.wait(lambda: graph.recorder_subs("/joint_states"))
+        assert graph.wait(lambda: graph.recorder_subs(JOINT_STATES))
         pub = subprocess.run([python, str(script), "300", ",".join(map(str, skipped))],
                              env=ros_env, capture_output=True, text=True, timeout=120)
         assert pub.returncode == 0 and "sent 295" in pub.stdout, pub.stderr
@@ -388,14 +390,14 @@ def test_stamp_gaps_reported_on_diagnostics_and_in_metadata(
     finally:
         _stop(rec)
     msgs = _rosbags(bag)
-    assert len(msgs["/joint_states"]) == 295
-    reported = [int(kv.value) for arr in msgs["/diagnostics"] for st in arr.status
-                if st.name == "recorder: bag" for kv in st.values
+    assert len(msgs[JOINT_STATES]) == 295
+    reported = [int(kv.value) for arr in msgs[DIAGNOSTICS] for st in arr.status
+                if st.name == DIAG_RECORDER_BAG for kv in st.values
                 if kv.key == "lost /joint_states"]
     assert reported and reported[-1] == len(skipped) and reported == sorted(reported)
     info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     lost = json.loads(info["custom_data"][LOST_KEY])
-    assert lost["/joint_states"] == len(skipped) and lost["/diagnostics"] == 0
+    assert lost[JOINT_STATES] == len(skipped) and lost[DIAGNOSTICS] == 0
     assert info["custom_data"][LOST_TOTAL_KEY] == str(len(skipped))
     with Reader(bag) as reader:  # rosbags reads the extra custom_data keys
         assert reader.storage.metadata.custom[LOST_KEY] == info["custom_data"][LOST_KEY]

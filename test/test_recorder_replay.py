@@ -20,6 +20,8 @@ from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from aac_ros.bag import read_messages
+from aac_ros.topics import (CLOCK, COMMANDS, DIAG_RECORDER_BAG, DIAGNOSTICS, JOINT_STATES,
+                            POLICY)
 
 N_JOINT = 300          # JointState messages published
 LATE_EVERY = 5         # the late topic carries every 5th index of the second half
@@ -179,14 +181,14 @@ def _wait_recorded(want: dict[str, int], timeout: float = 90.0, min_stamp_ns: in
     stamp = [0]
 
     def on_diag(msg: DiagnosticArray) -> None:
-        if any(st.name.startswith("recorder") for st in msg.status):
+        if any(st.name == DIAG_RECORDER_BAG for st in msg.status):
             stamp[0] = max(stamp[0], msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
         for st in msg.status:
             for kv in st.values:
                 if kv.key.startswith("count "):
                     seen[kv.key[len("count "):]] = int(kv.value)
 
-    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 50)
+    node.create_subscription(DiagnosticArray, DIAGNOSTICS, on_diag, 50)
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(node)
     end = time.monotonic() + timeout
@@ -225,7 +227,7 @@ def _record(tmp: Path, env: dict[str, str], python: str, bag: Path, n: int, peri
         assert pub.returncode == 0, err
         summary = json.loads(out.strip().splitlines()[-1])
         if wait_counts:
-            _wait_recorded({"/joint_states": summary["joint_states"],
+            _wait_recorded({JOINT_STATES: summary["joint_states"],
                             "/late_topic": summary["late"]})
         time.sleep(0.7)   # a few more diagnostics
         rec.send_signal(stop)
@@ -269,22 +271,22 @@ def test_recorder_sigint_exact_counts_and_contents(recording) -> None:
     assert "Traceback" not in rec.stderr
     msgs = _rosbags(bag)
     assert summary["joint_states"] == N_JOINT
-    assert len(msgs["/joint_states"]) == N_JOINT
-    assert len(msgs["/effort_controller/commands"]) == N_JOINT
+    assert len(msgs[JOINT_STATES]) == N_JOINT
+    assert len(msgs[COMMANDS]) == N_JOINT
     assert len(msgs["/late_topic"]) == summary["late"] > 0
-    assert [m.data.tolist() for m in msgs["/aac/policy"]] == [[7.0, 8.0, 9.0]]  # late joiner
-    for i, m in enumerate(msgs["/joint_states"]):
+    assert [m.data.tolist() for m in msgs[POLICY]] == [[7.0, 8.0, 9.0]]  # late joiner
+    for i, m in enumerate(msgs[JOINT_STATES]):
         assert (m.header.stamp.sec, m.header.stamp.nanosec) == (100, 1000 * i)
         assert m.name == ["shoulder", "elbow"] and m.header.frame_id == "base"
         assert m.position.tolist() == [0.001 * i, -0.002 * i]
         assert m.velocity.tolist() == [float(i), 0.5]
         assert m.effort.tolist() == [1.5, -2.5 * i]
-    assert [m.data.tolist() for m in msgs["/effort_controller/commands"]] == [
+    assert [m.data.tolist() for m in msgs[COMMANDS]] == [
         [float(i), 2.0 * i] for i in range(N_JOINT)]
     assert [m.data[0] for m in msgs["/late_topic"]] == [
         float(i) for i in range(N_JOINT // 2, N_JOINT) if i % LATE_EVERY == 0]
     # the recorder's own diagnostics were recorded too and count /joint_states
-    counts = [int(kv.value) for arr in msgs["/diagnostics"] for st in arr.status
+    counts = [int(kv.value) for arr in msgs[DIAGNOSTICS] for st in arr.status
               for kv in st.values if kv.key == "count /joint_states"]
     assert counts and counts == sorted(counts) and counts[-1] <= N_JOINT
 
@@ -293,16 +295,16 @@ def test_recorded_metadata_and_mcap(recording) -> None:
     bag, _, _ = recording
     info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     topics = {t["topic_metadata"]["name"]: t for t in info["topics_with_message_count"]}
-    assert topics["/joint_states"]["message_count"] == N_JOINT
-    assert topics["/joint_states"]["topic_metadata"]["type"] == "sensor_msgs/msg/JointState"
-    policy_qos = yaml.safe_load(topics["/aac/policy"]["topic_metadata"]["offered_qos_profiles"])
+    assert topics[JOINT_STATES]["message_count"] == N_JOINT
+    assert topics[JOINT_STATES]["topic_metadata"]["type"] == "sensor_msgs/msg/JointState"
+    policy_qos = yaml.safe_load(topics[POLICY]["topic_metadata"]["offered_qos_profiles"])
     assert policy_qos[0]["durability"] == "transient_local"
     assert policy_qos[0]["reliability"] == "reliable"
     assert info["message_count"] == sum(t["message_count"] for t in topics.values())
     with open(bag / "bag_0.mcap", "rb") as f:
         reader = make_reader(f)
         assert reader.get_header().profile == "ros2"
-        js = [m for _, c, m in reader.iter_messages(topics=["/joint_states"])]
+        js = [m for _, c, m in reader.iter_messages(topics=[JOINT_STATES])]
     assert len(js) == N_JOINT
     log = [m.log_time for m in js]
     assert log == sorted(log) and 0 < log[-1] - log[0] < 60e9  # receive times (node clock)
@@ -324,10 +326,10 @@ def test_recorder_kill9_then_repair(tmp_path: Path, ros_env: dict[str, str],
                          capture_output=True, text=True, timeout=60)
     assert fix.returncode == 0, fix.stderr
     msgs = _rosbags(bag)
-    assert "/aac/policy" not in msgs and "/rosout" not in msgs  # excluded
-    assert "/effort_controller/commands" in msgs
-    js = msgs.get("/joint_states", [])
-    raw = [m.data for m in read_messages(bag, topics=["/joint_states"])]
+    assert POLICY not in msgs and "/rosout" not in msgs  # excluded
+    assert COMMANDS in msgs
+    js = msgs.get(JOINT_STATES, [])
+    raw = [m.data for m in read_messages(bag, topics=[JOINT_STATES])]
     per_chunk = chunk // (min(len(r) for r in raw) + RECORD_OVERHEAD) + 1
     assert summary["joint_states"] - per_chunk <= len(js) <= summary["joint_states"]
     # what was recovered is the first messages, complete and in order
@@ -346,8 +348,8 @@ def test_recorder_sim_time_log_times(tmp_path: Path, ros_env: dict[str, str],
     assert rec.returncode == 0, rec.stderr
     with Reader(bag) as reader:  # topic selection by regular expression
         assert {c.topic for c in reader.connections} == {
-            "/joint_states", "/late_topic", "/clock", "/effort_controller/commands"}
-    js = list(read_messages(bag, topics=["/joint_states"]))
+            JOINT_STATES, "/late_topic", CLOCK, COMMANDS}
+    js = list(read_messages(bag, topics=[JOINT_STATES]))
     assert len(js) == summary["joint_states"] == n
     # every log time is a /clock value the publisher sent: the 999 s pre-roll (the recorder's
     # clock had it before the first joint state was sent) or 1000 s + k ms; never wall time,
@@ -362,7 +364,7 @@ def test_recorder_sim_time_log_times(tmp_path: Path, ros_env: dict[str, str],
 def test_replay_byte_identical_and_rate(recording, tmp_path: Path, ros_env: dict[str, str],
                                         python: str) -> None:
     bag, _, _ = recording
-    recorded = list(read_messages(bag, topics=["/joint_states"]))
+    recorded = list(read_messages(bag, topics=[JOINT_STATES]))
     span = (recorded[-1].log_time_ns - recorded[0].log_time_ns) / 1e9
     script = tmp_path / "capture.py"
     script.write_text(CAPTURE)
@@ -430,7 +432,7 @@ def test_replay_bad_bag_one_line_error(damage: str, recording, tmp_path: Path,
 def test_replay_loop_until_sigint(recording, tmp_path: Path, ros_env: dict[str, str],
                                   python: str) -> None:
     bag, _, _ = recording
-    recorded = [m.data for m in read_messages(bag, topics=["/joint_states"])]
+    recorded = [m.data for m in read_messages(bag, topics=[JOINT_STATES])]
     script = tmp_path / "capture.py"
     script.write_text(CAPTURE)
     out = tmp_path / "captured.json"

@@ -18,6 +18,8 @@ from ros_harness import (Stack, assert_one_line_error, current_position, goal_ac
                          is_rejection, model, policies_since, reason_of, run_cli,
                          wait_until_still)
 
+from aac_ros.topics import JOINT_STATES
+
 
 STACK_NODES = ("controller", "planner")
 
@@ -79,7 +81,7 @@ def _recording_stack(tmp_path: Path, **kw) -> Stack:
                  **kw)
 
 
-def _wait_recording(stack: Stack, topic: str = "/joint_states", timeout: float = 30) -> None:
+def _wait_recording(stack: Stack, topic: str = JOINT_STATES, timeout: float = 30) -> None:
     rec = stack["recorder"]
     ok = stack.probe.wait_for(lambda: f"recording {topic}" in rec.stderr()
                               or f"recording {topic}" in rec.stdout(), timeout)
@@ -193,7 +195,7 @@ def test_recorder_kill9_bag_repairable(tmp_path, ros_env):
     r = run_cli("bag", "repair", str(bag), env=ros_env)
     assert r.returncode == 0, r.stderr
     msgs = _read_rosbags(bag)
-    js = msgs["/joint_states"]
+    js = msgs[JOINT_STATES]
     assert len(js) > 200  # > 0.2 s of 1 kHz states survived (at most one 16 KiB chunk lost)
     _assert_contiguous_ticks(_stamps_ns(js))
     assert all(len(m.position) == 7 for m in js)
@@ -222,7 +224,7 @@ def test_recorder_stop_gives_complete_bag(tmp_path, ros_env, sig):
     finally:
         stack.close()
     msgs = _read_rosbags(bag)  # no repair needed: the bag was finalised
-    js = msgs["/joint_states"]
+    js = msgs[JOINT_STATES]
     stamps = _stamps_ns(js)
     _assert_contiguous_ticks(stamps)
     counts = {t: len(v) for t, v in msgs.items()}

@@ -16,6 +16,8 @@ import numpy as np
 
 from ros_harness import Stack, goal_ack, is_rejection, model
 
+from aac_ros.topics import DIAG_CONTROLLER, DIAG_PLANNER
+
 
 M = model()
 NAMES = list(M.joint_names)
@@ -82,9 +84,9 @@ def test_lockstep_reach_with_replans_at_100_hz(tmp_path):
 
         # the controller's report after the move
         t_end = time.perf_counter()
-        ctrl = probe.wait_status(lambda st: st.name == "aac_ros/controller" and st.wall > t_end,
+        ctrl = probe.wait_status(lambda st: st.name == DIAG_CONTROLLER and st.wall > t_end,
                                  30, t_end)
-        plan = probe.wait_status(lambda st: st.name == "aac_ros/planner" and st.wall > t_end,
+        plan = probe.wait_status(lambda st: st.name == DIAG_PLANNER and st.wall > t_end,
                                  30, t_end)
         assert ctrl is not None and plan is not None, s.logs()
         taken = int(_num(ctrl, "replans_taken"))

@@ -16,6 +16,8 @@ import pytest
 from ros_harness import NodeProcess, assert_one_line_error, stop_all
 from test_recorder_replay import _rosbags
 
+from aac_ros.topics import COMMANDS, JOINT_STATES, ROBOT_DESCRIPTION
+
 
 def _robot_or_skip(name: str):
     from aac_ros.errors import UserError
@@ -47,18 +49,18 @@ def test_demo_on_another_robot_reaches_its_goals_within_limits(name, ros_env, py
         assert got == expected, r.stdout
     model = load_model(str(path), entry.locked)
     bag = _rosbags(out / "bag")
-    states = bag["/joint_states"]
+    states = bag[JOINT_STATES]
     assert list(states[-1].name) == model.joint_names
     q_end = np.asarray(states[-1].position)
     assert np.abs(q_end - np.asarray(entry.home)).max() < 2e-3   # back home
     out_target = np.asarray(entry.home) + np.asarray(entry.offset)
     q = np.array([s.position for s in states])
     assert np.abs(q - out_target).min(axis=0).max() < 2e-3          # each joint got there
-    tau = np.array([c.data for c in bag["/effort_controller/commands"]])
+    tau = np.array([c.data for c in bag[COMMANDS]])
     assert len(tau) > 1000 and np.all(np.isfinite(tau))
     assert np.all(np.abs(tau) <= model.effort_limit * (1 + 1e-12)), "a command beyond the limits"
     # the sim published its URDF; it is in the bag
-    assert "panda" in bag["/robot_description"][0].data or name != "panda"
+    assert "panda" in bag[ROBOT_DESCRIPTION][0].data or name != "panda"
 
 
 def test_nodes_take_the_model_from_robot_description(ros_env, tmp_path):

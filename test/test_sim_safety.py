@@ -14,6 +14,7 @@ import threading
 import numpy as np
 
 from aac_ros.nodes.common import stamp_key
+from aac_ros.topics import COMMANDS, JOINT_STATES
 from ros_harness import Stack, model
 
 DT_NS = 1_000_000
@@ -40,12 +41,12 @@ class Answerer:
         self.states: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         self._enc = Float64ArrayEncoder(Float64MultiArray(data=[0.0] * n))
         node = stack.probe.node
-        self._pub = node.create_publisher(Float64MultiArray, "/effort_controller/commands",
+        self._pub = node.create_publisher(Float64MultiArray, COMMANDS,
                                           STATE_QOS)
         deep = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                           reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
-        self._sub = node.create_subscription(JointState, "/joint_states", self._on_state, deep)
+        self._sub = node.create_subscription(JointState, JOINT_STATES, self._on_state, deep)
 
     def set(self, torque) -> None:
         with self.lock:

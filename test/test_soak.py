@@ -5,6 +5,8 @@ import json
 
 from ros_harness import run_cli
 
+from aac_ros.topics import CLOCK, COMMANDS, GOAL, JOINT_STATES, POLICY
+
 
 def _stdout_json(text: str) -> dict:
     """The JSON document on stdout (Fast DDS may print its own log lines there first)."""
@@ -23,8 +25,8 @@ def test_short_soak_zero_loss(tmp_path, ros_env):
     res = json.loads(out.read_text())
     assert res == _stdout_json(r.stdout)
     topics = res["topics"]
-    for name in ("/joint_states", "/clock", "/effort_controller/commands", "/aac/goal",
-                 "/aac/policy"):
+    for name in (JOINT_STATES, CLOCK, COMMANDS, GOAL,
+                 POLICY):
         assert topics[name]["published"] > 0, (name, topics)
         assert topics[name]["recorded"] == topics[name]["published"], (name, topics)
     assert res["zero_loss"] is True

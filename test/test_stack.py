@@ -21,6 +21,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 
 from aac_ros.nodes.send_goal import GoalClient
 from aac_ros.stack import Stack, node_command
+from aac_ros.topics import (COMMANDS, DIAGNOSTICS, DIAG_CONTROLLER, DIAG_SIM_ARM, GOAL, GOAL_ACK,
+                            JOINT_STATES, POLICY)
 
 JOINTS = ["shoulder_flexion", "shoulder_abduction", "shoulder_rotation", "elbow_flexion",
           "elbow_pronation", "wrist_flexion", "wrist_deviation"]
@@ -89,7 +91,7 @@ def lockstep(tmp_path_factory):
     try:
         stack.start()
         client = GoalClient(node, on_state=states)
-        node.create_subscription(DiagnosticArray, "/diagnostics", diags, 100)
+        node.create_subscription(DiagnosticArray, DIAGNOSTICS, diags, 100)
         ok = client.wait_until(lambda: bool(stack.dead()) or (
             client.planner_ready() and client.state_ns >= 0
             and node.get_clock().now().nanoseconds > 0), 120.0)
@@ -120,7 +122,7 @@ class TestLockstep:
         # the sim's counters are published and the loop advanced
         # a report from after the first tick (one from before it, still "idle", may come first)
         def ticked() -> dict | None:
-            status = diags.latest("aac_ros/controller")
+            status = diags.latest(DIAG_CONTROLLER)
             values = {} if status is None else {kv.key: kv.value for kv in status.values}
             return values if int(values.get("ticks", 0)) > 0 else None
         assert client.wait_until(lambda: ticked() is not None, 10.0), \
@@ -168,7 +170,7 @@ class TestLockstep:
         assert fragment in ack.message
 
         def find():
-            return next((s for s in reversed(diags.statuses) if s.name == "aac_ros/planner/goal"
+            return next((s for s in reversed(diags.statuses) if s.name == GOAL_ACK
                          and {kv.key: kv.value for kv in s.values}.get("goal_id") == gid), None)
 
         assert client.wait_until(lambda: find() is not None, 5.0)
@@ -278,7 +280,7 @@ def test_realtime_loop_runs_and_counts(ros_env, python):
     rclpy.init(context=ctx)
     node = rclpy.create_node("test_rt", context=ctx)
     diags = DiagLog()
-    node.create_subscription(DiagnosticArray, "/diagnostics", diags, 100)
+    node.create_subscription(DiagnosticArray, DIAGNOSTICS, diags, 100)
     ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     try:
@@ -292,8 +294,8 @@ def test_realtime_loop_runs_and_counts(ros_env, python):
         end = time.monotonic() + 14.0
         while time.monotonic() < end:
             ex.spin_once(timeout_sec=0.1)
-        sim = diags.latest("aac_ros/sim_arm")
-        ctl = diags.latest("aac_ros/controller")
+        sim = diags.latest(DIAG_SIM_ARM)
+        ctl = diags.latest(DIAG_CONTROLLER)
         assert sim is not None and ctl is not None, diags.statuses[-5:]
         v = {kv.key: kv.value for kv in sim.values}
         assert v["mode"] == "realtime"
@@ -316,10 +318,10 @@ def test_realtime_loop_runs_and_counts(ros_env, python):
         # watchdog: stop the simulator -> the controller reports the fault (state_timeout 0.5 s)
         _stop(procs[:1])
         end = time.monotonic() + 5.0
-        while time.monotonic() < end and diags.latest("aac_ros/controller").message != \
+        while time.monotonic() < end and diags.latest(DIAG_CONTROLLER).message != \
                 "fault: no joint states":
             ex.spin_once(timeout_sec=0.1)
-        st = diags.latest("aac_ros/controller")
+        st = diags.latest(DIAG_CONTROLLER)
         assert st.message == "fault: no joint states" and st.level == bytes([2])
     finally:
         _stop(procs)
@@ -474,9 +476,9 @@ def test_composed_stack_reaches_goal_and_records(ros_env, python, tmp_path):
     with AnyReader([bag]) as reader:
         for conn, _t, _raw in reader.messages():
             counts[conn.topic] = counts.get(conn.topic, 0) + 1
-    assert counts.get("/aac/policy") == 1 and counts.get("/aac/goal") == 1, counts
+    assert counts.get(POLICY) == 1 and counts.get(GOAL) == 1, counts
     # lockstep: one command per state; the last state may be unanswered when SIGINT lands
-    assert 0 <= counts["/joint_states"] - counts["/effort_controller/commands"] <= 1, counts
+    assert 0 <= counts[JOINT_STATES] - counts[COMMANDS] <= 1, counts
 
 
 def test_compose_bad_arguments_one_line_error(ros_env, python):

@@ -24,11 +24,12 @@ from sensor_msgs.msg import JointState
 
 from aac_ros.nodes.send_goal import GoalClient
 from aac_ros.stack import Stack
+from aac_ros.topics import CLOCK, COMMANDS, DIAGNOSTICS, GOAL, JOINT_STATES, PLAN, POLICY
 
 JOINTS = ["shoulder_flexion", "shoulder_abduction", "shoulder_rotation", "elbow_flexion",
           "elbow_pronation", "wrist_flexion", "wrist_deviation"]
-TOPICS = {"/joint_states", "/effort_controller/commands", "/aac/goal", "/aac/policy", "/aac/plan",
-          "/diagnostics", "/clock"}
+TOPICS = {JOINT_STATES, COMMANDS, GOAL, POLICY, PLAN,
+          DIAGNOSTICS, CLOCK}
 DT_NS = 1_000_000
 
 
@@ -56,9 +57,9 @@ def recorded_reach(tmp_path_factory):
         # the recorder subscribes when its graph poll sees a topic; the planner needs a state
         # (its on-demand reader is the helper node "_planner_latest_joint_states", LatestMessage)
         assert client.wait_until(
-            lambda: subscribed("/joint_states", "recorder")
-            and subscribed("/effort_controller/commands", "recorder")
-            and subscribed("/joint_states", "_planner_latest_joint_states"), 60.0)
+            lambda: subscribed(JOINT_STATES, "recorder")
+            and subscribed(COMMANDS, "recorder")
+            and subscribed(JOINT_STATES, "_planner_latest_joint_states"), 60.0)
         client.spin_for(0.5)
         target = np.array([0.6, 0.4, 0.0, 1.0, 0.0, 0.2, 0.0])
         start_ns = node.get_clock().now().nanoseconds + 2_000_000_000  # (send waits to match)
@@ -82,7 +83,7 @@ def _read(bag):
         for conn, _t, raw in reader.messages():
             msg = reader.deserialize(raw, conn.msgtype)
             msgs.setdefault(conn.topic, []).append(msg)
-            if conn.topic == "/joint_states":
+            if conn.topic == JOINT_STATES:
                 raw_js.append(bytes(raw))
     return topics, msgs, raw_js
 
@@ -92,7 +93,7 @@ def test_bag_holds_every_topic_and_one_state_and_command_per_step(recorded_reach
     topics, msgs, _ = _read(bag)
     assert TOPICS <= topics, f"missing topics: {TOPICS - topics}"
     stamps = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
-                       for m in msgs["/joint_states"]])
+                       for m in msgs[JOINT_STATES]])
     ticks = np.unique(stamps)
     # every sim step from the first recorded state on is there: no gap, nothing lost mid-run
     assert np.all(np.diff(ticks) == DT_NS), "gap in the recorded joint states"
@@ -103,7 +104,7 @@ def test_bag_holds_every_topic_and_one_state_and_command_per_step(recorded_reach
     # and the graph poll subscribes to the two topics in either order: compare from the first
     # state whose command is in the bag)
     keys = (stamps // 1000) % 2**32
-    cmd_keys = np.array([m.layout.data_offset for m in msgs["/effort_controller/commands"]])
+    cmd_keys = np.array([m.layout.data_offset for m in msgs[COMMANDS]])
     has_cmd = np.isin(keys, cmd_keys)
     first = int(np.argmax(has_cmd))
     assert stamps[first] < start_ns, "commands recorded only after the move started"
@@ -113,14 +114,14 @@ def test_bag_holds_every_topic_and_one_state_and_command_per_step(recorded_reach
     in_range = np.isin(cmd_keys, keys[first:]).sum()
     distinct = len(np.unique(keys[first:]))
     assert distinct - 1 <= in_range <= len(stamps) - first, (distinct, in_range, len(stamps))
-    assert len(msgs["/clock"]) >= len(ticks) - 1
+    assert len(msgs[CLOCK]) >= len(ticks) - 1
     # the arm reached the goal: the recorded states say so (end of the task window)
-    js = msgs["/joint_states"]
+    js = msgs[JOINT_STATES]
     idx = [list(js[0].name).index(j) for j in JOINTS]
     at_end = [m for m, s in zip(js, stamps) if s == start_ns + 900_000_000]
     assert at_end, "no state at the end of the task window"
     assert np.abs(np.asarray(at_end[-1].position)[idx] - target).max() < 1e-3
-    assert len(msgs["/aac/policy"]) >= 1 and len(msgs["/aac/goal"]) == 1
+    assert len(msgs[POLICY]) >= 1 and len(msgs[GOAL]) == 1
 
 
 def test_replaying_the_bag_reproduces_joint_states_byte_for_byte(recorded_reach, tmp_path):
@@ -132,7 +133,7 @@ def test_replaying_the_bag_reproduces_joint_states_byte_for_byte(recorded_reach,
     got: list[bytes] = []
     qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.VOLATILE)
-    node.create_subscription(JointState, "/joint_states", lambda b: got.append(bytes(b)), qos,
+    node.create_subscription(JointState, JOINT_STATES, lambda b: got.append(bytes(b)), qos,
                              raw=True)
     stop = threading.Event()
     executor = SingleThreadedExecutor(context=ctx)

@@ -55,6 +55,8 @@ from rosbags.rosbag2 import Reader
 from aac_ros.bag.writer import LOST_KEY, LOST_TOTAL_KEY
 from aac_ros.core.policy import Policy
 from aac_ros.paths import config_path
+from aac_ros.topics import (CLOCK, DIAGNOSTICS, DIAG_CONTROLLER, DIAG_PLANNER, DIAG_RECORDER_BAG,
+                            DIAG_SIM_ARM, GOAL, GOAL_ACK, JOINT_STATES, PLAN, POLICY)
 from ros_harness import BROKEN_LOG_MARKS, NodeProcess, stop_all
 from test_recorder_replay import _rosbags
 
@@ -368,7 +370,7 @@ def test_planner_on_host_a_arm_on_host_b(hosts: TwoHosts, tmp_path: Path, ros_en
     recorder = None
     try:
         recorder = node("B", "recorder", {"use_sim_time": True, "bag_path": str(bag),
-                                          "exclude": ["/clock"], "diagnostics_period": 0.5})
+                                          "exclude": [CLOCK], "diagnostics_period": 0.5})
         probe = node("B", "probe", module="two_hosts_probe")
         planner = node("A", "planner", {"use_sim_time": True})
         procs += [probe, planner]
@@ -378,15 +380,15 @@ def test_planner_on_host_a_arm_on_host_b(hosts: TwoHosts, tmp_path: Path, ros_en
         everyone = [recorder, *procs]
         # the sim re-publishes its state 0 until a controller answers it: once the recorder
         # has it, the controller may start, and the bag holds every state from t = 0
-        diag.wait(lambda s: s["name"] == "recorder: bag" and _int(s, "count /joint_states") >= 1,
+        diag.wait(lambda s: s["name"] == DIAG_RECORDER_BAG and _int(s, "count /joint_states") >= 1,
                   TIMEOUT, "state 0 in the recorder", everyone)
         controller = node("B", "controller", {"use_sim_time": True})
         procs.insert(1, controller)
         everyone.append(controller)
-        diag.wait(lambda s: s["name"] == "aac_ros/sim_arm" and _int(s, "ticks") > 200,
+        diag.wait(lambda s: s["name"] == DIAG_SIM_ARM and _int(s, "ticks") > 200,
                   TIMEOUT, "the lockstep loop running", everyone)
         # host A's planner, seen from host B: it has B's joint states and fast kernels
-        diag.wait(lambda s: s["name"] == "aac_ros/planner" and s["message"] == "ready"
+        diag.wait(lambda s: s["name"] == DIAG_PLANNER and s["message"] == "ready"
                   and s["values"].get("kernels_ready") == "True", TIMEOUT,
                   "the planner on host A ready", everyone)
         tx_a0 = hosts.tx_bytes("A")
@@ -400,21 +402,21 @@ def test_planner_on_host_a_arm_on_host_b(hosts: TwoHosts, tmp_path: Path, ros_en
         rc = send.wait(TIMEOUT)
         assert rc == 0, f"send_goal exit {rc}:\n{send.stdout()}\n{send.stderr()}"
         assert f"goal {GOAL_ID}: accepted" in send.stdout(), send.stdout()
-        ack = diag.wait(lambda s: s["name"] == "aac_ros/planner/goal"
+        ack = diag.wait(lambda s: s["name"] == GOAL_ACK
                         and s["values"].get("goal_id") == GOAL_ID, TIMEOUT,
                         "the acknowledgement on host B", everyone)
         start_ns = int(ack["values"]["start_time_ns"])
         end_ns = start_ns + int(round((FLIGHT + WINDOW) * 1e9))
         # robot time on B past the plan's end, and the recorder has written all of it
-        diag.wait(lambda s: s["name"] == "aac_ros/sim_arm"
+        diag.wait(lambda s: s["name"] == DIAG_SIM_ARM
                   and _int(s, "ticks") * DT_NS > end_ns + 200_000_000, TIMEOUT,
                   "sim time past the plan", everyone)
-        last_sim = diag.latest("aac_ros/sim_arm")
-        diag.wait(lambda s: s["name"] == "recorder: bag"
+        last_sim = diag.latest(DIAG_SIM_ARM)
+        diag.wait(lambda s: s["name"] == DIAG_RECORDER_BAG
                   and _int(s, "count /joint_states") > _int(last_sim, "ticks"), TIMEOUT,
                   "the recorder caught up", everyone)
-        sim_status = diag.latest("aac_ros/sim_arm")
-        ctl = diag.wait(lambda s: s["name"] == "aac_ros/controller"
+        sim_status = diag.latest(DIAG_SIM_ARM)
+        ctl = diag.wait(lambda s: s["name"] == DIAG_CONTROLLER
                         and _int(s, "plan_id") == int(ack["values"]["plan_id"])
                         and s["values"].get("state") == "holding", TIMEOUT,
                         "the controller holding the plan's target", everyone)
@@ -433,22 +435,22 @@ def test_planner_on_host_a_arm_on_host_b(hosts: TwoHosts, tmp_path: Path, ros_en
 
     # ---- the bag recorded on host B, read with rosbags ---------------------------------------
     msgs = _rosbags(bag)
-    policies = msgs.get("/aac/policy", [])
-    goals = msgs.get("/aac/goal", [])
+    policies = msgs.get(POLICY, [])
+    goals = msgs.get(GOAL, [])
     assert [g.header.frame_id for g in goals] == [GOAL_ID], "the goal is not in the bag once"
     assert len(policies) == 1, f"{len(policies)} policies in the bag"
     policy = Policy.from_array(np.asarray(policies[0].data, dtype=np.float64))
     assert policy.start_ns == start_ns and policy.plan_id == int(ack["values"]["plan_id"])
     # the policy crossed the link (A's kernel sent at least its bytes into it)
     assert tx_a > 8 * len(policies[0].data), (tx_a, len(policies[0].data))
-    plans = [p for p in msgs.get("/aac/plan", []) if p.header.frame_id == GOAL_ID]
+    plans = [p for p in msgs.get(PLAN, []) if p.header.frame_id == GOAL_ID]
     assert len(plans) == 1, "the expected trajectory is not in the bag once"
     target = policy.final_target
     expected = np.array([MOVED.get(j, np.nan) for j in JOINTS])
     moved = ~np.isnan(expected)
     assert np.allclose(target[moved], expected[moved])
 
-    js = msgs["/joint_states"]
+    js = msgs[JOINT_STATES]
     idx = [list(js[0].name).index(j) for j in JOINTS]
     stamps = np.array([m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in js])
     q_all = np.array([np.asarray(m.position)[idx] for m in js])
@@ -458,7 +460,7 @@ def test_planner_on_host_a_arm_on_host_b(hosts: TwoHosts, tmp_path: Path, ros_en
     # 3. nothing lost: the recorder's own account, and every lockstep stamp from 0 on
     info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     lost = json.loads(info["custom_data"][LOST_KEY])
-    assert lost.get("/joint_states") == 0 and all(n == 0 for n in lost.values()), lost
+    assert lost.get(JOINT_STATES) == 0 and all(n == 0 for n in lost.values()), lost
     assert info["custom_data"][LOST_TOTAL_KEY] == "0", info["custom_data"]
     ticks, first, counts = np.unique(stamps, return_index=True, return_counts=True)
     assert ticks[0] == 0, f"the bag starts at {ticks[0]} ns, not at the sim's t = 0"
@@ -541,15 +543,15 @@ def test_planner_on_host_a_arm_on_host_b(hosts: TwoHosts, tmp_path: Path, ros_en
     assert line in controller.stderr(), controller.stderr()[-2000:]
     steps_seen = [(a.header.stamp.sec * 1_000_000_000 + a.header.stamp.nanosec,
                 int({kv.key: kv.value for kv in s.values}["step"]))
-               for a in msgs["/diagnostics"] for s in a.status
-               if s.name == "aac_ros/controller"
+               for a in msgs[DIAGNOSTICS] for s in a.status
+               if s.name == DIAG_CONTROLLER
                and {kv.key: kv.value for kv in s.values}.get("state") == "tracking"]
     assert steps_seen, "no controller diagnostics while tracking"
     for stamp, step in steps_seen:
         assert abs(step - (stamp - start_ns) / DT_NS) <= 3, (stamp, step, start_ns)
 
     with Reader(bag) as reader:  # arrival on host B (the recorder's log time, sim time)
-        conns = [c for c in reader.connections if c.topic in ("/aac/goal", "/aac/policy")]
+        conns = [c for c in reader.connections if c.topic in (GOAL, POLICY)]
         arrival = {c.topic: t for c, t, _ in reader.messages(connections=conns)}
     print(f"\ntwo hosts [{hosts.kind}]: goal on B at {(arrival['/aac/goal'] - start_ns) / 1e6:+.0f}"
           f" ms, policy at {(arrival['/aac/policy'] - start_ns) / 1e6:+.0f} ms of sim time after "

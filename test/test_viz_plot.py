@@ -29,6 +29,8 @@ import pytest
 from aac_ros.core.markers import ArmMarkers, parse_visuals, plan_at
 from aac_ros.core.model import ArmModel
 from aac_ros.paths import config_path
+from aac_ros.topics import (COMMANDS, DIAGNOSTICS, GOAL, GOAL_ACK, GOAL_POINT, JOINT_STATES,
+                            MARKERS, PLAN, ROBOT_DESCRIPTION, VIZ_EFFORT_LIMIT, VIZ_PLAN_STATE)
 from ros_harness import NodeProcess, assert_one_line_error, run_cli
 
 URDF = str(config_path("human_arm.urdf"))
@@ -231,15 +233,15 @@ class _Peer:
         self.plan_states: list = []
         self.limits: list = []
         n = self.node
-        self.js_pub = n.create_publisher(JointState, "/joint_states", STATE_QOS)
-        self.plan_pub = n.create_publisher(JointTrajectory, "/aac/plan", LATCHED_QOS)
-        self.goal_pub = n.create_publisher(JointTrajectory, "/aac/goal", GOAL_QOS)
-        self.point_pub = n.create_publisher(PointStamped, "/aac/goal_point", GOAL_QOS)
+        self.js_pub = n.create_publisher(JointState, JOINT_STATES, STATE_QOS)
+        self.plan_pub = n.create_publisher(JointTrajectory, PLAN, LATCHED_QOS)
+        self.goal_pub = n.create_publisher(JointTrajectory, GOAL, GOAL_QOS)
+        self.point_pub = n.create_publisher(PointStamped, GOAL_POINT, GOAL_QOS)
         qos = QoSProfile(depth=100)
-        n.create_subscription(MarkerArray, "/aac/markers", self._keep(self.arrays), qos)
-        n.create_subscription(JointState, "/aac/viz/plan_state", self._keep(self.plan_states),
+        n.create_subscription(MarkerArray, MARKERS, self._keep(self.arrays), qos)
+        n.create_subscription(JointState, VIZ_PLAN_STATE, self._keep(self.plan_states),
                               qos)
-        n.create_subscription(JointState, "/aac/viz/effort_limit", self._keep(self.limits), qos)
+        n.create_subscription(JointState, VIZ_EFFORT_LIMIT, self._keep(self.limits), qos)
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(n)
         self.thread = threading.Thread(target=self._spin, daemon=True)
@@ -299,7 +301,7 @@ def test_viz_node_publishes_markers_matching_forward_kinematics(tmp_path, ros_en
     viz = NodeProcess("viz", {"rate": 30.0}, log_dir=tmp_path, env=ros_env)
     try:
         node = peer.node
-        assert peer.wait(lambda: node.count_publishers("/aac/markers") >= 1
+        assert peer.wait(lambda: node.count_publishers(MARKERS) >= 1
                          and peer.js_pub.get_subscription_count() >= 1
                          and peer.plan_pub.get_subscription_count() >= 1
                          and peer.point_pub.get_subscription_count() >= 1
@@ -458,9 +460,9 @@ def recorded_run(tmp_path_factory):
         def subscribed(topic: str, who: str) -> bool:
             return any(i.node_name == who for i in node.get_subscriptions_info_by_topic(topic))
 
-        assert client.wait_until(lambda: subscribed("/joint_states", "recorder")
-                                 and subscribed("/effort_controller/commands", "recorder")
-                                 and subscribed("/joint_states", "_planner_latest_joint_states"),
+        assert client.wait_until(lambda: subscribed(JOINT_STATES, "recorder")
+                                 and subscribed(COMMANDS, "recorder")
+                                 and subscribed(JOINT_STATES, "_planner_latest_joint_states"),
                                  60.0)
         client.spin_for(0.5)
         now = node.get_clock().now().nanoseconds
@@ -495,20 +497,20 @@ def _independent(bag: Path, model: ArmModel, point, point_id: str) -> dict[str, 
     plans, goals, accepted = [], {}, {}
     with AnyReader([bag]) as reader:
         for conn, log_t, raw in reader.messages():
-            if conn.topic not in ("/joint_states", "/aac/plan", "/aac/goal", "/diagnostics"):
+            if conn.topic not in (JOINT_STATES, PLAN, GOAL, DIAGNOSTICS):
                 continue
             m = reader.deserialize(raw, conn.msgtype)
-            if conn.topic == "/diagnostics":
+            if conn.topic == DIAGNOSTICS:
                 for st in m.status:
                     values = {kv.key: kv.value for kv in st.values}
-                    if st.name == "aac_ros/planner/goal" and values.get("result") == "accepted":
+                    if st.name == GOAL_ACK and values.get("result") == "accepted":
                         accepted[values["goal_id"]] = log_t
                 continue
-            if conn.topic == "/joint_states":
+            if conn.topic == JOINT_STATES:
                 s = m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
                 idx = [list(m.name).index(j) for j in names]
                 states.setdefault(s, (np.asarray(m.position)[idx], np.asarray(m.effort)[idx]))
-            elif conn.topic == "/aac/plan":
+            elif conn.topic == PLAN:
                 idx = [list(m.joint_names).index(j) for j in names]
                 plans.append((m.header.frame_id,
                               m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
@@ -575,7 +577,7 @@ def test_bag_plot_of_a_recorded_run(recorded_run, tmp_path):
     # the package's human arm
     from aac_ros.bag import open_bag
 
-    recorded = "/robot_description" in open_bag(bag).topics
+    recorded = ROBOT_DESCRIPTION in open_bag(bag).topics
     assert summary["model"] == ("bag:/robot_description" if recorded else URDF), summary["model"]
     assert summary["root_frame"] == "base_link"
     assert summary["joint_states"] == expected["_total"]["joint_states"]
@@ -616,10 +618,10 @@ def test_bag_plot_finds_a_namespaced_stack(recorded_run, tmp_path):
     topics = open_bag(bag).topics
     with BagWriter(moved) as w:
         for name, info in topics.items():
-            w.add_topic(name if name == "/diagnostics" else "/arm2" + name, info.type,
+            w.add_topic(name if name == DIAGNOSTICS else "/arm2" + name, info.type,
                         info.offered_qos_profiles)
         for m in read_messages(bag):
-            w.write(m.topic if m.topic == "/diagnostics" else "/arm2" + m.topic, m.data,
+            w.write(m.topic if m.topic == DIAGNOSTICS else "/arm2" + m.topic, m.data,
                     m.log_time_ns, m.publish_time_ns)
     r = run_cli("bag", "plot", str(bag), "--out", str(tmp_path / "a"), "--quiet", timeout=300)
     assert r.returncode == 0, r.stderr
@@ -685,9 +687,9 @@ def test_foxglove_layout_panels_and_topics():
     assert set(kinds) >= {"3D", "Plot", "DiagnosticSummary"}
     three_d = kinds["3D"]
     assert three_d["followTf"] == ArmModel.default().root_frame == "base_link"
-    assert three_d["topics"]["/aac/markers"]["visible"] is True
-    assert three_d["publish"]["pointTopic"] == "/aac/goal_point"
-    assert kinds["DiagnosticSummary"]["topicToRender"] == "/diagnostics"
+    assert three_d["topics"][MARKERS]["visible"] is True
+    assert three_d["publish"]["pointTopic"] == GOAL_POINT
+    assert kinds["DiagnosticSummary"]["topicToRender"] == DIAGNOSTICS
     plots = [cfg for pid, cfg in panels.items() if pid.startswith("Plot!")]
     values = [{p["value"] for p in cfg["paths"]} for cfg in plots]
     n = ArmModel.default().n

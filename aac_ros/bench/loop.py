@@ -96,6 +96,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from aac_ros import topics
 from aac_ros.procs import NodeGroup, NodeProcess, rss_kib, stop_all  # noqa: F401 - re-exported
 
 
@@ -150,8 +151,8 @@ class Probe:
                  commands: bool = True, policies: bool = True, plans: bool = False,
                  keep_policy_data: bool = False,
                  answer: bool = False, clock: bool = False,
-                 state_topic: str = "/joint_states",
-                 command_topic: str = "/effort_controller/commands") -> None:
+                 state_topic: str = topics.JOINT_STATES,
+                 command_topic: str = topics.COMMANDS) -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.executors import SingleThreadedExecutor
@@ -197,14 +198,14 @@ class Probe:
         self.node = rclpy.create_node(f"{name}_{os.getpid()}_{id(self) % 10000}",
                                       context=self.context)
         n = self.node
-        n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, DIAG_QOS)
+        n.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self._on_diag, DIAG_QOS)
         from aac_ros.nodes.common import stamp_key
         self._key = stamp_key
         if joint_states or answer:
             n.create_subscription(JointState, state_topic, self._on_js, deep)
         if clock:
             from rosgraph_msgs.msg import Clock as ClockMsg
-            n.create_subscription(ClockMsg, "/clock", self._on_clock, QoSProfile(
+            n.create_subscription(ClockMsg, topics.CLOCK, self._on_clock, QoSProfile(
                 history=HistoryPolicy.KEEP_LAST, depth=1,
                 reliability=ReliabilityPolicy.BEST_EFFORT))
         if answer:
@@ -213,10 +214,10 @@ class Probe:
         if commands:
             n.create_subscription(Float64MultiArray, command_topic, self._on_cmd, deep)
         if policies:
-            n.create_subscription(Float64MultiArray, "/aac/policy", self._on_policy, LATCHED_QOS)
+            n.create_subscription(Float64MultiArray, topics.POLICY, self._on_policy, LATCHED_QOS)
         if plans:
-            n.create_subscription(JointTrajectory, "/aac/plan", self._on_plan, LATCHED_QOS)
-        self.goal_pub = n.create_publisher(JointTrajectory, "/aac/goal", GOAL_QOS)
+            n.create_subscription(JointTrajectory, topics.PLAN, self._on_plan, LATCHED_QOS)
+        self.goal_pub = n.create_publisher(JointTrajectory, topics.GOAL, GOAL_QOS)
         self._JointTrajectory = JointTrajectory
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(n)
@@ -406,7 +407,7 @@ class Probe:
         """Wait for the planner's periodic status ``ready`` with ``kernels_ready`` (it has joint
         states and its numba kernels are loaded — compiling them can take a minute after a
         core change; it plans with numpy meanwhile) and for its goal subscription."""
-        st = self.wait_status(lambda s: s.name == "aac_ros/planner"
+        st = self.wait_status(lambda s: s.name == topics.DIAG_PLANNER
                               and s.message.startswith("ready")
                               and s.values.get("kernels_ready", "True") == "True", timeout)
         return st is not None and self.wait_subscribers(timeout)
@@ -850,10 +851,10 @@ def _replan_phase(args: Any, log_dir: Path, env: Mapping[str, str], model: Any,
             accepted += bool(ack and ack.values.get("result") == "accepted")
             time.sleep(args.flight + 0.3 + 0.2)   # the move, its task window, a little hold
         t_end = time.perf_counter()
-        plan = _wait_diag(probe, "aac_ros/planner", 10.0, since=t_end,
-                          pred=lambda st: st.name == "aac_ros/planner")
-        ctrl = _wait_diag(probe, "aac_ros/controller", 10.0, since=t_end,
-                          pred=lambda st: st.name == "aac_ros/controller")
+        plan = _wait_diag(probe, topics.DIAG_PLANNER, 10.0, since=t_end,
+                          pred=lambda st: st.name == topics.DIAG_PLANNER)
+        ctrl = _wait_diag(probe, topics.DIAG_CONTROLLER, 10.0, since=t_end,
+                          pred=lambda st: st.name == topics.DIAG_CONTROLLER)
         last = _wait_diag(probe, "sim_arm", 10.0, since=t_end)
     finally:
         procs.stop()
@@ -1012,7 +1013,7 @@ def _bag_missing_ticks(bag: Path, dt_ns: int = 1_000_000) -> int | None:
     ticks: set[int] = set()
     try:
         with AnyReader([bag]) as reader:
-            conns = [c for c in reader.connections if c.topic == "/joint_states"]
+            conns = [c for c in reader.connections if c.topic == topics.JOINT_STATES]
             for conn, _t, raw in reader.messages(connections=conns):
                 m = reader.deserialize(raw, conn.msgtype)
                 ticks.add(round((m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)

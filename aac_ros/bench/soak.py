@@ -38,6 +38,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from aac_ros import topics
 from aac_ros.bench.common import machine, progress, versions, write_json
 from aac_ros.bench.loop import Probe, _random_goal, isolate_domain
 from aac_ros.errors import UserError
@@ -61,22 +62,22 @@ def _read_bag(bag: Path, k0: int, k1: int, dt_ns: int) -> dict[str, Any]:
     with AnyReader([bag]) as reader:
         for conn, _t, raw in reader.messages():
             totals[conn.topic] = totals.get(conn.topic, 0) + 1
-            if conn.topic == "/joint_states":
+            if conn.topic == topics.JOINT_STATES:
                 m = reader.deserialize(raw, conn.msgtype)
                 k = round((m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec) / dt_ns)
                 if k0 <= k <= k1:
                     js_ticks.add(k)
-            elif conn.topic == "/clock":
+            elif conn.topic == topics.CLOCK:
                 m = reader.deserialize(raw, conn.msgtype)
                 k = round((m.clock.sec * 1_000_000_000 + m.clock.nanosec) / dt_ns)
                 if k0 <= k <= k1:
                     clock_ticks.add(k)
-            elif conn.topic == "/effort_controller/commands":
+            elif conn.topic == topics.COMMANDS:
                 m = reader.deserialize(raw, conn.msgtype)
                 cmd_keys.add(int(m.layout.data_offset))
-            elif conn.topic == "/aac/goal":
+            elif conn.topic == topics.GOAL:
                 goal_ids.append(reader.deserialize(raw, conn.msgtype).header.frame_id)
-            elif conn.topic == "/aac/policy":
+            elif conn.topic == topics.POLICY:
                 m = reader.deserialize(raw, conn.msgtype)
                 plan_ids.append(int(m.data[1]))
 
@@ -226,14 +227,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     goals_after = [g for g, _ in sent[n_sent_warm:]]
     goal_set = set(got["goal_ids"])
     plan_set = set(got["plan_ids"])
-    topics = {
-        "/joint_states": {"published": k1 - k0 + 1, "recorded": len(got["js_ticks"])},
-        "/clock": {"published": k1 - k0 + 1, "recorded": len(got["clock_ticks"])},
-        "/effort_controller/commands": {"published": got["cmd_wanted"],
+    per_topic = {
+        topics.JOINT_STATES: {"published": k1 - k0 + 1, "recorded": len(got["js_ticks"])},
+        topics.CLOCK: {"published": k1 - k0 + 1, "recorded": len(got["clock_ticks"])},
+        topics.COMMANDS: {"published": got["cmd_wanted"],
                                         "recorded": len(got["cmd_keys"])},
-        "/aac/goal": {"published": len(goals_after),
+        topics.GOAL: {"published": len(goals_after),
                       "recorded": sum(g in goal_set for g in goals_after)},
-        "/aac/policy": {"published": len(plans_after),
+        topics.POLICY: {"published": len(plans_after),
                         "recorded": sum(p in plan_set for p in plans_after)},
     }
     window_s = min(args.rss_window, 15.0 * args.minutes)  # at most a quarter of the run
@@ -245,7 +246,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "sim_seconds": (k1 - k0) * dt_ns / 1e9,
         "goals_sent": len(goals_after),
         "goals_planned": len(plans_after),
-        "topics": topics,
+        "topics": per_topic,
         "bag_totals": got["totals"],
         "rss_kib_start": rss_start, "rss_kib_end": rss_end,
         "rss_growth_fraction": growth,
@@ -255,7 +256,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "missing_plan_ids": sorted(set(plans_after) - plan_set),
         "processes_alive_at_end": alive,
         "recorder_exit_code": rec_rc,
-        "zero_loss": all(t["published"] == t["recorded"] for t in topics.values()),
+        "zero_loss": all(t["published"] == t["recorded"] for t in per_topic.values()),
         "rss_ok": all(g is not None and g <= 0.05 for g in growth.values()),
         "machine": machine(), "versions": versions(("rosbags",)),
     })

@@ -43,6 +43,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from aac_ros import topics
 from aac_ros.procs import NodeGroup
 
 
@@ -120,7 +121,7 @@ class RosTrialRunner:
         self.node = rclpy.create_node("aac_flash_hogan")
         self.client = GoalClient(self.node, on_state=self._on_state)
         self._cmd_pub = self.node.create_publisher(Float64MultiArray,
-                                                   "/effort_controller/commands", STATE_QOS)
+                                                   topics.COMMANDS, STATE_QOS)
         self._cmd = Float64MultiArray()
         self._cmd.data = [0.0] * model.n
         self._dt_ns = int(round(settings.dt * 1e9))

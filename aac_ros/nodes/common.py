@@ -121,7 +121,7 @@ def load_model(path: str = "", locked_joints: Sequence[str] = (), *,
             tmp.write(text)
         path = tmp.name
     path = path or str(config_path("human_arm.urdf"))
-    what = "/robot_description" if text is not None else repr(path)
+    what = topics.ROBOT_DESCRIPTION if text is not None else repr(path)
     try:
         return ArmModel.from_urdf(path, locked_joints=list(locked_joints) or None)
     except UserError as exc:
@@ -282,7 +282,7 @@ class Diagnostics:
         Topic name (default ``/diagnostics``).
     """
 
-    def __init__(self, node: Node, name: str, topic: str = "/diagnostics") -> None:
+    def __init__(self, node: Node, name: str, topic: str = topics.DIAGNOSTICS) -> None:
         self._node = node
         self.name = name
         self._pub = node.create_publisher(DiagnosticArray, topic, DIAG_QOS)

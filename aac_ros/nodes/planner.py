@@ -125,6 +125,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from aac_ros import topics
 from aac_ros.core.goal import (Goal, GoalRejected, hand_goal_posture, validate_clock, validate_goal,
                               validate_state)
 from aac_ros.errors import UserError
@@ -134,7 +135,6 @@ from aac_ros.nodes.common import (DIAG_QOS, ERROR, GOAL_QOS, LATCHED_QOS, OK, ST
                                   refuse_second_stack, run_node, set_attribute, set_stamp_ns,
                                   stamp_to_ns, steady_clock, topic_name)
 
-ACK_NAME = "aac_ros/planner/goal"
 SLOW_SOLVE_S = 0.02  #: a goal solved slower than this whose start passed starts when published
 #: Delay (s, steady clock) of the one-shot goal timer: a goal callback that finds nothing
 #: pending starts it, it answers what is pending then (the goals queued behind that one too).
@@ -237,18 +237,18 @@ class Planner(Node):
         self.decimation = declare(self, "plan_decimation", 10, "publish every k-th step of the "
                                   "expected trajectory on the plan topic", check=positive,
                                   on_change=set_attribute(self, "decimation"))
-        goal_topic = declare(self, "goal_topic", "/aac/goal", "subscribed goals",
+        goal_topic = declare(self, "goal_topic", topics.GOAL, "subscribed goals",
                              check=topic_name)
-        point_topic = declare(self, "goal_point_topic", "/aac/goal_point", "subscribed hand "
+        point_topic = declare(self, "goal_point_topic", topics.GOAL_POINT, "subscribed hand "
                               "goals (PointStamped, the model's root frame)", check=topic_name)
         self.point_duration = declare(self, "point_goal_duration", 1.0, "a hand goal is "
                                       "reached this long after its start, s", check=positive,
                                       on_change=set_attribute(self, "point_duration"))
-        state_topic = declare(self, "joint_states_topic", "/joint_states", "subscribed state",
+        state_topic = declare(self, "joint_states_topic", topics.JOINT_STATES, "subscribed state",
                               check=topic_name)
-        policy_topic = declare(self, "policy_topic", "/aac/policy", "published policy",
+        policy_topic = declare(self, "policy_topic", topics.POLICY, "published policy",
                                check=topic_name)
-        plan_topic = declare(self, "plan_topic", "/aac/plan", "published expected trajectory",
+        plan_topic = declare(self, "plan_topic", topics.PLAN, "published expected trajectory",
                              check=topic_name)
         diag_rate = declare(self, "diagnostics_rate", 1.0, "diagnostics rate, Hz", check=positive)
         self.delivery_timeout = declare(
@@ -311,7 +311,7 @@ class Planner(Node):
         self.get_logger().info("planning kernels compiling in the background (numpy sweep "
                                "until ready)")
         self._kernels = BackgroundWarmUp(("separable",), on_done=self._kernels_done)
-        self.diag = Diagnostics(self, "aac_ros/planner")
+        self.diag = Diagnostics(self, topics.DIAG_PLANNER)
         self._policy_pub = self.create_publisher(Float64MultiArray, policy_topic, LATCHED_QOS)
         self._plan_pub = self.create_publisher(JointTrajectory, plan_topic, LATCHED_QOS)
         # the state when a goal arrives, not a callback per 1 kHz state (see LatestMessage);
@@ -514,7 +514,7 @@ class Planner(Node):
         self.last_solve_ms = (t1 - t0) * 1e3
         self.accepted += 1
         self.last_result = f"{goal.goal_id}: accepted"
-        self.diag.publish_many([Diagnostics.status(ACK_NAME, OK, "accepted", {
+        self.diag.publish_many([Diagnostics.status(topics.GOAL_ACK, OK, "accepted", {
             "goal_id": goal.goal_id, "result": "accepted", "plan_id": p.seq,
             "start_time": f"{start_ns // 1_000_000_000}.{start_ns % 1_000_000_000:09d}",
             "start_time_ns": str(start_ns), "steps": policy.steps,
@@ -653,14 +653,14 @@ class Planner(Node):
         self.rejected += 1
         self.last_result = f"{p.goal_id}: rejected: {text}"
         self.get_logger().error(f"goal {p.goal_id!r} rejected: {text}")
-        return Diagnostics.status(ACK_NAME, ERROR, text, {
+        return Diagnostics.status(topics.GOAL_ACK, ERROR, text, {
             "goal_id": p.goal_id, "result": "rejected", "reason": reason, **(p.extra or {})})
 
     def _superseded(self, p: _Pending, newer: _Pending):
         """Count a goal superseded by ``newer``; returns its acknowledgement status (WARN)."""
         self.superseded += 1
         self.last_result = f"{p.goal_id}: superseded by {newer.goal_id}"
-        return Diagnostics.status(ACK_NAME, WARN, f"superseded by goal {newer.goal_id!r}: a "
+        return Diagnostics.status(topics.GOAL_ACK, WARN, f"superseded by goal {newer.goal_id!r}: a "
                                   "newer goal arrived before this one was planned", {
                                       "goal_id": p.goal_id, "result": "superseded",
                                       "reason": "superseded", "superseded_by": newer.goal_id,
@@ -745,9 +745,9 @@ def _planner_alive(node: Node, wait_s: float = 2.5) -> bool:
 
     end = time.monotonic() + wait_s
     while (left := end - time.monotonic()) > 0:
-        ok, msg = wait_for_message(DiagnosticArray, node, "/diagnostics", qos_profile=DIAG_QOS,
+        ok, msg = wait_for_message(DiagnosticArray, node, topics.DIAGNOSTICS, qos_profile=DIAG_QOS,
                                    time_to_wait=left)
-        if ok and any(st.name.startswith("aac_ros/planner") for st in msg.status):
+        if ok and any(st.name.startswith(topics.DIAG_PLANNER) for st in msg.status):
             return True
     return False
 

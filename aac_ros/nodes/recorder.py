@@ -571,7 +571,7 @@ class Recorder(Node):
         total = sum(lost.values())
         status = DiagnosticStatus(
             level=DiagnosticStatus.WARN if total else DiagnosticStatus.OK,
-            name=f"{self.get_name()}: bag", hardware_id=str(self.writer.path),
+            name=topics.DIAG_RECORDER_BAG, hardware_id=str(self.writer.path),
             message=f"recording {len(self._recording)} topics, "
                     f"{stats.message_count} messages, {total} lost")
         status.values = [KeyValue(key="bag_path", value=str(self.writer.path)),
