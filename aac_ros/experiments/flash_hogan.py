@@ -1388,7 +1388,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.through_ros:
         from aac_ros.experiments import through_ros
 
-        runner = through_ros.make_runner(model, settings)
+        runner = through_ros.make_runner(model, settings, TrialRunner(model, settings))
     t0 = time.perf_counter()
     try:
         study = Study(model, settings, runner=runner)

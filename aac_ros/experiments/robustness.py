@@ -177,14 +177,14 @@ class Robustness:
         """The trials of level ``label`` again through the node stack (lockstep sim_arm with
         the level's mismatch parameters, planner, controller; :mod:`through_ros`): the largest
         relative difference of error and energy from the in-process trials."""
-        from aac_ros.experiments.flash_hogan import trial_seed
+        from aac_ros.experiments.flash_hogan import TrialRunner, trial_seed
         from aac_ros.experiments.through_ros import make_runner
 
         row = next((r for r in self.levels if r[1] == label), None)
         if row is None:
             raise UserError(f"--through-ros: no level {label!r} (levels: "
                             f"{', '.join(r[1] for r in self.levels)})")
-        runner = make_runner(self.model, self.s)
+        runner = make_runner(self.model, self.s, TrialRunner(self.model, self.s))
         diffs = {"error": 0.0, "energy": 0.0}
         count = 0
         try:

@@ -55,9 +55,10 @@ RUN_TIMEOUT = 300.0
 MAX_ATTEMPTS = 4
 
 
-def make_runner(model: Any, settings: Any) -> Any:
-    """A trial runner that drives the node stack."""
-    return RosTrialRunner(model, settings)
+def make_runner(model: Any, settings: Any, local: Any) -> Any:
+    """A trial runner that drives the node stack; ``local`` (a
+    :class:`~aac_ros.experiments.flash_hogan.TrialRunner`) runs the other trials in-process."""
+    return RosTrialRunner(model, settings, local)
 
 
 def _fmt_list(values: Sequence[float]) -> str:
@@ -94,11 +95,10 @@ class RosTrialRunner:
     """:class:`~aac_ros.experiments.flash_hogan.TrialRunner` whose evaluation trials
     (``keep=True``) run through the node stack; other trials run in-process."""
 
-    def __init__(self, model: Any, settings: Any) -> None:
+    def __init__(self, model: Any, settings: Any, local: Any) -> None:
         import rclpy
         from std_msgs.msg import Float64MultiArray
 
-        from aac_ros.experiments.flash_hogan import TrialRunner
         from aac_ros.nodes.common import STATE_QOS
         from aac_ros.nodes.send_goal import GoalClient
         from aac_ros.paths import ensure_ament_prefix
@@ -110,7 +110,7 @@ class RosTrialRunner:
         self.env = dict(os.environ)
         # node logs of the current trial (overwritten by the next; removed by close())
         self.log_dir = tempfile.mkdtemp(prefix="aac_ros_through_ros_")
-        self.local = TrialRunner(model, settings)
+        self.local = local
         self.model = model
         self.s = settings
         self.trials_through_ros = 0
