@@ -4,14 +4,20 @@
   energy uses it (a front that doubles back does not count twice);
 * a re-tune with another saturation cap re-runs no cached training trial, and lifting the cap
   never gives a worse training objective;
-* the window gains are those of the solved plan's feedback at the window steps.
+* the window gains are those of the solved plan's feedback at the window steps;
+* docs/experiment.md quotes the committed results.json (window gains, sensitivity table).
 """
 from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from test_experiment import _tiny_config
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _pt(q, energy, error):
@@ -85,3 +91,13 @@ def test_window_gains_are_the_plans_feedback_in_the_window(tmp_path):
     text = window_gains_text({"aac_window_gains": g})
     assert f"Kp {g['median']['Kp'][0]:.3g}" in text
 
+
+def test_experiment_doc_quotes_the_committed_results():
+    from aac_ros.experiments.flash_hogan import sensitivity_table, window_gains_text
+
+    res = json.loads((ROOT / "docs/results/results.json").read_text())
+    doc = " ".join((ROOT / "docs/experiment.md").read_text().split())
+    assert " ".join(window_gains_text(res).split()) in doc
+    table = sensitivity_table(res)
+    assert table and all(line in doc for line in table.splitlines())
+    assert (ROOT / "docs/results/table1.md").read_text().count(table.splitlines()[2]) == 1
