@@ -59,8 +59,10 @@ without a disturbance, to the end of the horizon. The commanded variant instead 
 effort of fighting ``d̂`` against the task error; near the end of the horizon the remaining
 error costs less than holding against ``d̂``, so it gives up there (in the exact ZOH model with
 a constant ``d`` of 2–6 rad/s²: end error 6 mrad against 45 µrad without ``d`` — the physical
-variant reaches the 45 µrad). On the arm the physical variant had the smaller end errors (for
-0.05 rad failures) at 2–4 % more energy; the commanded one is kept as an option.
+variant reaches the 45 µrad). On the arm (c = 1, two moves × two seeds, τ = 20 ms) the
+physical variant had the smaller end errors (what a 0.05 rad failure counts: 29 against 49
+mrad at mass ×1.5, 128 against 246 mrad with 1 kg) at −3 … +4 % of the commanded variant's
+energy; the commanded one is kept as an option.
 
 With ``d̂ = 0`` the re-plan is the plan (``retarget`` of the unchanged tail: equal to 1e-12);
 a re-plan is one feed-forward pass over the remaining steps (separable kernel: tens of µs for

@@ -13,7 +13,10 @@ Table I — then smaller ones), the study
    rejecting gain sets that saturate the effort limits or go unstable;
 2. evaluates CTC, CTC/MJ and AAC (the paper's weights) on separate *evaluation* seeds, the same
    seeds for the three controllers (common random numbers);
-3. writes ``results.json``, ``table1.md``, ``trials.csv`` and four figures (see :func:`main`).
+3. at the Table-I level, re-tunes both with every saturation cap of
+   ``ctc.saturation_sensitivity`` and evaluates them again (how much the energy ratios depend
+   on the cap), and reads AAC's feedback gains in the task window off the solved plans;
+4. writes ``results.json``, ``table1.md``, ``trials.csv`` and four figures (see :func:`main`).
 
 Every trial runs on :mod:`aac_ros.core` directly: :class:`~aac_ros.core.simulate.Simulator`
 (noise ``c·√dt·N(0, I)`` on the joint velocity per step), the controller evaluated every
