@@ -43,6 +43,13 @@ nothing else. ``relay_lockstep_steps_per_s``, ``relay_realtime_on_time_fraction`
 ``relay_realtime_latency_median_s`` / ``_p99_s`` are its figures and ``*_vs_relay`` the
 controller's over the relay's (``lockstep_steps_per_s_vs_relay`` 1.0 = the controller costs
 the loop nothing beyond rclpy; ``realtime_latency_*_vs_relay`` > 1 = slower than the floor).
+The controller and the relay run ``--pairs`` times each, interleaved (controller, relay,
+relay, controller, ...), so that a machine whose speed drifts between runs (other load, a
+virtual machine's stolen time) weighs on both alike; each real-time run lasts
+``--realtime-seconds`` / ``--pairs``. The top-level figures pool the runs (counts summed;
+latency median/p99 and lockstep steps/s = the median over the runs); ``lockstep_pairs`` and
+``realtime_pairs`` list each pair; ``realtime_on_time_points_below_relay`` = the relay's
+on-time fraction minus the controller's, in percentage points.
 
 ``machine_scheduling_stalls``: before the real-time runs, a 3 s busy loop counts the gaps
 > 1 ms in which this process did not run at all (other work, or the hypervisor taking the
@@ -560,6 +567,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="with --realtime-priority: the CPU of sim_arm and of the controller "
                          "(their cpu_affinity parameter, as ros2_control's); 'none' = no "
                          "pinning; 'auto' (default) = the first two CPUs if there are two")
+    ap.add_argument("--pairs", type=int, default=3,
+                    help="controller/relay comparisons, interleaved (controller, relay, relay, "
+                         "controller, ...) so that both see the same machine; each real-time "
+                         "run lasts --realtime-seconds / PAIRS")
     ap.add_argument("--goals", type=int, default=20, help="goals for the planner latency")
     ap.add_argument("--flight", type=float, default=1.0, help="goal time of each goal, s")
     ap.add_argument("--seed", type=int, default=0)
@@ -576,12 +587,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(list(argv) if argv is not None else None)
     if (args.lockstep_seconds <= 0 or args.realtime_seconds < 0 or args.goals < 1
             or not 0 <= args.realtime_priority <= 99 or args.replan_goals < 0
-            or not 0 < args.replan_rate <= 1000):
+            or not 0 < args.replan_rate <= 1000 or args.pairs < 1):
         from aac_ros.errors import UserError
 
         raise UserError("--lockstep-seconds must be > 0, --realtime-seconds >= 0, --goals >= 1, "
                         "--realtime-priority 0-99, --replan-goals >= 0, --replan-rate in "
-                        "(0, 1000] Hz")
+                        "(0, 1000] Hz, --pairs >= 1")
     pin = _parse_affinity(args.cpu_affinity)
     domain = isolate_domain()
     log_dir = Path(args.log_dir or tempfile.mkdtemp(prefix="aac_ros_bench_loop_"))
@@ -677,22 +688,35 @@ def main(argv: Sequence[str] | None = None) -> int:
     result["lockstep_exit_codes"] = {p.label: p.returncode for p in procs.values()}
     result["lockstep_recorder_missing_states"] = _bag_missing_ticks(log_dir / "bag_lockstep")
 
-    # ---- phase 1b: lockstep again, tuned (SCHED_FIFO, pinned) ------------------------------
+    # ---- phase 1b/1c: lockstep tuned (SCHED_FIFO, pinned), against the rclpy floor --------
+    # the relay in the controller's place, same stack and scheduling; interleaved pairs
     if args.realtime_priority > 0:
         base = {k: result[k] for k in ("lockstep_steps_per_s", "lockstep_realtime_factor",
                                        "lockstep_recorder_missing_states")}
         base["scheduling"] = "normal"
         result["lockstep_baseline_normal_scheduling"] = base
-        tuned = _lockstep_tuned_phase(args, log_dir, env, pin)
-        result.update(tuned)
-
-    # ---- phase 1c: the rclpy floor: the relay in the controller's place ---------------------
-    # the same stack and scheduling as the top-level lockstep_* keys
-    relay = _lockstep_tuned_phase(args, log_dir, env, pin if args.realtime_priority else None,
-                                  loop="relay", prio=args.realtime_priority)
-    result["relay_lockstep_steps_per_s"] = relay["lockstep_steps_per_s"]
-    result["lockstep_steps_per_s_vs_relay"] = _ratio(result["lockstep_steps_per_s"],
-                                                     relay["lockstep_steps_per_s"])
+    lock_pin = pin if args.realtime_priority else None
+    runs = _interleaved(args.pairs, lambda loop: _lockstep_tuned_phase(
+        args, log_dir, env, lock_pin, loop=loop, prio=args.realtime_priority))
+    ctrl_runs, relay_runs = runs["controller"], runs["relay"]
+    if args.realtime_priority > 0:
+        result.update(ctrl_runs[-1])
+        result["lockstep_steps_per_s"] = float(np.median(
+            [r["lockstep_steps_per_s"] for r in ctrl_runs]))
+        result["lockstep_realtime_factor"] = float(np.median(
+            [r["lockstep_realtime_factor"] for r in ctrl_runs]))
+        result["lockstep_recorder_missing_states"] = _sum_missing(ctrl_runs)
+    result["relay_lockstep_steps_per_s"] = float(np.median(
+        [r["lockstep_steps_per_s"] for r in relay_runs]))
+    result["relay_lockstep_recorder_missing_states"] = _sum_missing(relay_runs)
+    result["lockstep_steps_per_s_vs_relay"] = _ratio(
+        float(np.median([r["lockstep_steps_per_s"] for r in ctrl_runs])),
+        result["relay_lockstep_steps_per_s"])
+    result["lockstep_pairs"] = [
+        {"controller_steps_per_s": c["lockstep_steps_per_s"],
+         "relay_steps_per_s": r["lockstep_steps_per_s"],
+         "ratio": _ratio(c["lockstep_steps_per_s"], r["lockstep_steps_per_s"])}
+        for c, r in zip(ctrl_runs, relay_runs)]
 
     # ---- phase 3: real time --------------------------------------------------------------
     if args.realtime_seconds > 0:
@@ -713,22 +737,29 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"CPU {c}: {st['stalls_per_s']:.1f} stalls/s, {st['stalled_fraction'] * 100:.2f} % "
                 f"of the time away" for c, st in per_cpu.items())
                 + f"; on-time ceiling ~{result['realtime_on_time_ceiling_estimate']:.4f}")
-        runs = [0] + ([args.realtime_priority] if args.realtime_priority > 0 else [])
-        for prio in runs:
-            rt = _realtime_phase(args, log_dir, env, prio, pin if prio else None)
-            if prio == runs[-1]:
-                result.update(rt)
-            else:
-                result["realtime_baseline_normal_scheduling"] = {
-                    k: v for k, v in rt.items() if not k.startswith("controller_diag")}
-        # the rclpy floor with the scheduling of the top-level realtime_* keys
-        rt = _realtime_phase(args, log_dir, env, runs[-1], pin if runs[-1] else None,
-                             loop="relay")
+        top = args.realtime_priority if args.realtime_priority > 0 else 0
+        seconds = args.realtime_seconds / args.pairs
+        if top:
+            rt = _realtime_phase(args, log_dir, env, 0, None, seconds=args.realtime_seconds)
+            result["realtime_baseline_normal_scheduling"] = {
+                k: v for k, v in rt.items() if not k.startswith("controller_diag")}
+        # the controller against the rclpy floor, same scheduling, interleaved pairs
+        runs = _interleaved(args.pairs, lambda loop: _realtime_phase(
+            args, log_dir, env, top, pin if top else None, loop=loop, seconds=seconds))
+        ctrl, relay = _pool_realtime(runs["controller"]), _pool_realtime(runs["relay"])
+        result.update(ctrl)
         for key in ("realtime_on_time_fraction", "realtime_latency_median_s",
                     "realtime_latency_p99_s"):
-            result[f"relay_{key}"] = rt[key]
-            result[f"{key}_vs_relay"] = _ratio(result[key], rt[key])
-        result["relay_realtime_tick_rate_hz"] = rt["realtime_tick_rate_hz"]
+            result[f"relay_{key}"] = relay[key]
+            result[f"{key}_vs_relay"] = _ratio(result[key], relay[key])
+        result["realtime_on_time_points_below_relay"] = 100.0 * (
+            relay["realtime_on_time_fraction"] - ctrl["realtime_on_time_fraction"])
+        result["relay_realtime_tick_rate_hz"] = relay["realtime_tick_rate_hz"]
+        result["realtime_pairs"] = [
+            {side: {k: r[k] for k in ("realtime_on_time_fraction", "realtime_latency_median_s",
+                                      "realtime_latency_p99_s")}
+             for side, r in (("controller", c), ("relay", rl))}
+            for c, rl in zip(runs["controller"], runs["relay"])]
 
     # ---- phase 4: re-planning ------------------------------------------------------------
     if args.replan_goals > 0:
@@ -934,10 +965,56 @@ def _loop_node(procs: NodeGroup, loop: str, params: Mapping[str, Any],
     return procs.start("controller", params, label=label)
 
 
+#: Runs so far per lockstep configuration (each run records its own bag).
+_RUNS: dict[str, int] = {}
+
+
+def _interleaved(pairs: int, run: Callable[[str], dict[str, Any]]) -> dict[str, list]:
+    """``run("controller")`` and ``run("relay")`` ``pairs`` times each, in the order
+    controller, relay, relay, controller, controller, relay, ... (ABBA), so that a machine whose
+    speed drifts (other load, a virtual machine's stolen time) weighs on both alike."""
+    out: dict[str, list] = {"controller": [], "relay": []}
+    for i in range(pairs):
+        for loop in (("controller", "relay") if i % 2 == 0 else ("relay", "controller")):
+            out[loop].append(run(loop))
+    return out
+
+
+def _sum_missing(runs: Sequence[Mapping[str, Any]]) -> int | None:
+    """Total states missing from the bags of ``runs`` (None if a bag could not be read)."""
+    counts = [r["lockstep_recorder_missing_states"] for r in runs]
+    return None if any(c is None for c in counts) else int(sum(counts))
+
+
+def _pool_realtime(runs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Real-time runs of one loop as one: counts summed (on-time = all answered within dt /
+    all ticks), latency median and p99 = the median of the runs' values."""
+    counts = {k: sum(r["realtime_counts"][k] for r in runs) for k in runs[0]["realtime_counts"]}
+    ticks = max(counts["ticks"], 1.0)
+
+    def med(key: str) -> float | None:
+        vals = [r[key] for r in runs if r[key] is not None]
+        return float(np.median(vals)) if vals else None
+
+    out = dict(runs[-1])
+    out.update({
+        "realtime_on_time_fraction": counts["answered_within_dt"] / ticks,
+        "realtime_answered_before_next_tick_fraction": 1.0 - counts["missing_commands"] / ticks,
+        "realtime_tick_rate_hz": counts["ticks"] / max(counts["wall_s"], 1e-9),
+        "realtime_counts": counts,
+        "realtime_runs": len(runs),
+    })
+    for key in ("realtime_sim_latency_median_s", "realtime_sim_latency_p99_s",
+                "realtime_latency_median_s", "realtime_latency_p99_s"):
+        out[key] = med(key)
+    return out
+
+
 def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
                     priority: int, pin: tuple[int, int] | None = None,
-                    loop: str = "controller") -> dict[str, Any]:
-    """sim_arm (realtime, 1 kHz) + controller for ``--realtime-seconds``; the real-time keys.
+                    loop: str = "controller", seconds: float | None = None) -> dict[str, Any]:
+    """sim_arm (realtime, 1 kHz) + controller for ``seconds`` (default ``--realtime-seconds``);
+    the real-time keys.
 
     ``priority`` > 0 runs both nodes with ``realtime_priority`` (SCHED_FIFO for all their
     threads); 0 = normal scheduling. ``pin`` = (sim CPU, controller CPU) for ``cpu_affinity``.
@@ -950,8 +1027,8 @@ def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
         what += f", sim_arm on CPU {pin[0]}, controller on CPU {pin[1]}"
     sim_extra = {"cpu_affinity": [pin[0]]} if pin else {}
     ctrl_extra = {"cpu_affinity": [pin[1]]} if pin else {}
-    progress(f"bench loop: real time 1 kHz for {args.realtime_seconds:g} s (sim_arm + "
-             f"{loop}, {what})")
+    seconds = args.realtime_seconds if seconds is None else seconds
+    progress(f"bench loop: real time 1 kHz for {seconds:g} s (sim_arm + {loop}, {what})")
     probe = Probe("aac_bench_probe_rt", joint_states=False, commands=False, policies=False)
     procs = NodeGroup(log_dir=log_dir, env=env)
     tag = f"realtime.prio{priority}"
@@ -966,8 +1043,7 @@ def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
             raise RuntimeError("real-time sim_arm reports no ticks")
         # warm-up: skip the first second of commands
         first = _wait_diag(probe, "sim_arm", 10.0, since=first.wall + 1.0)
-        last = _wait_diag(probe, "sim_arm", args.realtime_seconds + 10.0,
-                          since=first.wall + args.realtime_seconds)
+        last = _wait_diag(probe, "sim_arm", seconds + 10.0, since=first.wall + seconds)
         ctrl = probe.latest_status("controller")
     finally:
         procs.stop()
@@ -1042,7 +1118,8 @@ def _lockstep_tuned_phase(args: Any, log_dir: Path, env: Mapping[str, str],
              + (f"SCHED_FIFO {prio}{where}, recorder FIFO {rec_prio}" if prio
                 else f"normal scheduling{where}"))
     tag = f"lockstep_{'tuned' if prio else 'normal'}{'_relay' if loop == 'relay' else ''}"
-    bag = log_dir / f"bag_{tag}"
+    _RUNS[tag] = _RUNS.get(tag, 0) + 1
+    bag = log_dir / f"bag_{tag}_{_RUNS[tag]}"
     probe = Probe(f"aac_bench_probe_{tag}", joint_states=False, commands=False, policies=False)
     procs = NodeGroup(log_dir=log_dir, env=env)
     try:
