@@ -122,12 +122,13 @@ BY_NAME = {t.name: t for t in TOPICS}
 RECORDED = (JOINT_STATES, COMMANDS, CLOCK, GOAL, GOAL_POINT, POLICY, PLAN, DIAGNOSTICS)
 
 
-def markdown_table() -> str:
-    """The topic table of docs/nodes.md."""
-    lines = ["| topic | type | QoS (publisher) | from → to |", "|---|---|---|---|"]
+def markdown_table(qos: bool = True) -> str:
+    """The topic table of docs/nodes.md (``qos=False``: the README's, without the QoS)."""
+    columns = ["topic", "type"] + (["QoS (publisher)"] if qos else []) + ["from → to"]
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for t in TOPICS:
-        lines.append(f"| `{t.name}` | {t.type} | {t.qos.text()} | "
-                     f"{t.publishers} → {t.subscribers} |")
+        lines.append(f"| `{t.name}` | {t.type} | " + (f"{t.qos.text()} | " if qos else "")
+                     + f"{t.publishers} → {t.subscribers} |")
     return "\n".join(lines)
 
 

@@ -12,11 +12,11 @@ from aac_ros import topics
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def test_docs_topic_table_is_the_contract():
-    text = (ROOT / "docs" / "nodes.md").read_text()
-    assert topics.markdown_table() in text, (
-        "docs/nodes.md's topic table differs from aac_ros.topics; it should read:\n"
-        + topics.markdown_table())
+@pytest.mark.parametrize("page, qos", [("docs/nodes.md", True), ("README.md", False)])
+def test_docs_topic_table_is_the_contract(page, qos):
+    table = topics.markdown_table(qos=qos)
+    assert table in (ROOT / page).read_text(), (
+        f"{page}'s topic table differs from aac_ros.topics; it should read:\n{table}")
 
 
 @pytest.mark.parametrize("topic", topics.TOPICS, ids=lambda t: t.name)
