@@ -122,6 +122,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         from aac_ros.nodes.recorder import bound_heap_growth
 
         bound_heap_growth()
-    from aac_ros.nodes.common import run_nodes
+    from aac_ros.nodes.runtime import run_nodes
 
     return run_nodes(classes, args, prog="aac-ros compose")

@@ -1,7 +1,7 @@
 """Every node's parameters from their one declaration: the tables in docs/parameters.md, and
 the check that ``config/<node>.yaml`` gives each declared parameter its declared default.
 
-Each node declares its parameters once (:func:`aac_ros.nodes.common.declare`: name, type,
+Each node declares its parameters once (:func:`aac_ros.nodes.params.declare`: name, type,
 default, range check, description, runtime-changeable or not), and the declaration is kept on
 the node (``aac_declared``). This module creates each node in a ROS context of its own, with
 no parameter file, and reads those declarations back.

@@ -1,6 +1,6 @@
 """Run-time parameter changes (``ros2 param set``): refused with a reason, or applied.
 
-Unit level: :func:`aac_ros.nodes.common.declare` on an in-process node (read-only by default,
+Unit level: :func:`aac_ros.nodes.params.declare` on an in-process node (read-only by default,
 runtime parameters checked as at start-up, atomic sets rolled back, ``use_sim_time`` fixed).
 
 Over real DDS: ``sim_arm``, ``planner`` and ``recorder`` as separate processes; this process
@@ -20,7 +20,7 @@ import rclpy.executors
 from rcl_interfaces.srv import GetParameters, SetParameters, SetParametersAtomically
 from rclpy.parameter import Parameter, parameter_value_to_python
 
-from aac_ros.nodes.common import USE_SIM_TIME_REASON, declare, positive, set_attribute
+from aac_ros.nodes.params import USE_SIM_TIME_REASON, declare, positive, set_attribute
 from aac_ros.errors import UserError
 from aac_ros.topics import DIAGNOSTICS, DIAG_SIM_ARM
 from ros_harness import Stack, goal_ack, model, reason_of

@@ -75,8 +75,11 @@ def _recording_stack(tmp_path: Path, **kw) -> Stack:
     """sim (lockstep) + recorder, driven by the real controller (the sim steps exactly once per
     answered state)."""
     nodes = ["recorder", "sim_arm", "controller"]
+    # paced at half real time: the probe's own Python subscriber must take every state even on
+    # a loaded machine (the bag is compared with what it received)
     return Stack(tmp_path, nodes=nodes,
-                 params={"recorder": {"chunk_size": 16384}},
+                 params={"recorder": {"chunk_size": 16384},
+                         "sim_arm": {"lockstep_max_rate": 500.0}},
                  probe_kw={"answer": False, "commands": False, "policies": False},
                  **kw)
 

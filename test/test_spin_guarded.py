@@ -1,4 +1,4 @@
-"""The executor net under every node's callbacks (aac_ros.nodes.common.spin_guarded): a
+"""The executor net under every node's callbacks (aac_ros.nodes.runtime.spin_guarded): a
 callback that raises is logged and the node goes on; shutdown ends the spin."""
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import time
 import pytest
 import rclpy
 
-from aac_ros.nodes.common import make_executor, spin_guarded
+from aac_ros.nodes.runtime import make_executor, spin_guarded
 
 
 @pytest.mark.parametrize("events", [False, True], ids=["single", "events"])

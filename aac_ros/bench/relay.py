@@ -3,7 +3,7 @@
 It answers each ``/joint_states`` with a zero ``/effort_controller/commands`` (one zero per
 joint) whose ``layout.data_offset`` is the state's stamp key (what sim_arm matches commands
 by), and does nothing else: no policy, no state checks, no diagnostics. It runs like a node of
-the product (:func:`aac_ros.nodes.common.run_node`, the controller's executor choice, the same
+the product (:func:`aac_ros.nodes.runtime.run_node`, the controller's executor choice, the same
 QoS, ``realtime_priority`` and ``cpu_affinity`` parameters), so that the bench can swap it for
 the controller and measure how much of the loop's time is rclpy and DDS alone.
 
@@ -19,8 +19,9 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from aac_ros import topics
-from aac_ros.nodes.common import (STATE_PUB_QOS, STATE_QOS, declare_cpu_affinity,
-                                  declare_realtime_priority, run_node, stamp_key)
+from aac_ros.nodes.common import STATE_PUB_QOS, STATE_QOS, stamp_key
+from aac_ros.nodes.params import declare_cpu_affinity, declare_realtime_priority
+from aac_ros.nodes.runtime import run_node
 
 
 class Relay(Node):

@@ -76,11 +76,12 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from aac_ros import topics
 from aac_ros.cdr import Float64ArrayEncoder, JointStateDecoder
 from aac_ros.errors import UserError
-from aac_ros.nodes.common import (ERROR, LATCHED_QOS, OK, STATE_PUB_QOS, STATE_QOS, WARN,
-                                  ClockCheck, Diagnostics, JointStateView, OnDemandSimTime, declare,
-                                  declare_cpu_affinity, declare_realtime_priority, declare_model,
-                                  non_negative, positive, run_node, stamp_key_ns, stamp_to_ns,
-                                  steady_clock, topic_name)
+from aac_ros.nodes.common import (ClockCheck, Diagnostics, ERROR, JointStateView, LATCHED_QOS, OK,
+                                  OnDemandSimTime, STATE_PUB_QOS, STATE_QOS, WARN, declare_model,
+                                  stamp_key_ns, stamp_to_ns, steady_clock)
+from aac_ros.nodes.params import (declare, declare_cpu_affinity, declare_realtime_priority,
+                                  non_negative, positive, topic_name)
+from aac_ros.nodes.runtime import run_node
 
 RING = 4096  # compute-time samples kept for the statistics
 FAULT_REPORT_PERIOD_NS = 200_000_000  # at most this often an immediate fault report (steady)
@@ -105,7 +106,7 @@ class Controller(Node):
     """The AAC controller node (see the module docstring)."""
 
     NODE_NAME = "controller"
-    PREFER_EVENTS_EXECUTOR = True  # see aac_ros.nodes.common.make_executor
+    PREFER_EVENTS_EXECUTOR = True  # see aac_ros.nodes.runtime.make_executor
 
     def __init__(self) -> None:
         super().__init__(self.NODE_NAME)

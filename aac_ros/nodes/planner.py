@@ -107,7 +107,7 @@ value is refused with a reason; they apply from the next goal on): ``p_angle``,
 ``point_goal_duration``, ``delivery_timeout``, ``replan_rate`` (from the next timer tick).
 All others (``urdf_path``, ``dt``, the topics,
 ``diagnostics_rate``, and rclpy's ``use_sim_time``) are read-only: restart the node to change
-them (:func:`aac_ros.nodes.common.declare`).
+them (:func:`aac_ros.nodes.params.declare`).
 """
 from __future__ import annotations
 
@@ -129,11 +129,12 @@ from aac_ros import topics
 from aac_ros.core.goal import (Goal, GoalRejected, hand_goal_posture, validate_clock, validate_goal,
                               validate_state)
 from aac_ros.errors import UserError
-from aac_ros.nodes.common import (DIAG_QOS, ERROR, GOAL_QOS, LATCHED_QOS, OK, STATE_QOS, WARN,
-                                  ClockCheck, Diagnostics, JointStateView, LatestMessage,
-                                  OnDemandSimTime, declare, declare_model, non_negative, positive,
-                                  refuse_second_stack, run_node, set_attribute, set_stamp_ns,
-                                  stamp_to_ns, steady_clock, topic_name)
+from aac_ros.nodes.common import (ClockCheck, DIAG_QOS, Diagnostics, ERROR, GOAL_QOS,
+                                  JointStateView, LATCHED_QOS, LatestMessage, OK, OnDemandSimTime,
+                                  STATE_QOS, WARN, declare_model, refuse_second_stack, set_stamp_ns,
+                                  stamp_to_ns, steady_clock)
+from aac_ros.nodes.params import declare, non_negative, positive, set_attribute, topic_name
+from aac_ros.nodes.runtime import run_node
 
 SLOW_SOLVE_S = 0.02  #: a goal solved slower than this whose start passed starts when published
 #: Delay (s, steady clock) of the one-shot goal timer: a goal callback that finds nothing
@@ -205,7 +206,7 @@ class Planner(Node):
     """The AAC planner node (see the module docstring)."""
 
     NODE_NAME = "planner"
-    PREFER_EVENTS_EXECUTOR = True  # see aac_ros.nodes.common.make_executor
+    PREFER_EVENTS_EXECUTOR = True  # see aac_ros.nodes.runtime.make_executor
 
     def __init__(self) -> None:
         super().__init__(self.NODE_NAME)

@@ -66,8 +66,9 @@ from aac_ros import topics
 from aac_ros.bag import schema
 from aac_ros.bag.writer import LOST_KEY, LOST_TOTAL_KEY, BagWriter, header_stamp_ns
 from aac_ros.errors import UserError
-from aac_ros.nodes.common import (DIAG_QOS, PROGRESS_QOS, declare_realtime_priority,
-                                  qos_profile, run_node)
+from aac_ros.nodes.common import DIAG_QOS, PROGRESS_QOS, qos_profile
+from aac_ros.nodes.params import declare_realtime_priority
+from aac_ros.nodes.runtime import run_node
 from aac_ros.paths import config_path
 
 #: Subscription event callbacks (message lost, incompatible QoS). Off: with the
@@ -107,7 +108,7 @@ def declare_parameters(node: Node, table: dict[str, tuple[Any, str]]) -> dict[st
     """
     from rclpy.exceptions import ParameterException
 
-    from aac_ros.nodes.common import record_declaration
+    from aac_ros.nodes.params import record_declaration
 
     values: dict[str, Any] = {}
     for name, (default, text) in table.items():

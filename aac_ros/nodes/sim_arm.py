@@ -58,7 +58,7 @@ Parameters that can change at run time (``ros2 param set``; checked as at start-
 value is refused with a reason; they apply from the next tick): ``lockstep_max_rate``,
 ``command_timeout`` and ``safe_damping``. All others (``mode``, ``dt``, ``urdf_path``,
 ``integrator``, ``substeps``, ``noise_c``, ``friction``, ``seed``, the topics, ...) are
-read-only: restart the node to change them (:func:`aac_ros.nodes.common.declare`).
+read-only: restart the node to change them (:func:`aac_ros.nodes.params.declare`).
 """
 from __future__ import annotations
 
@@ -77,12 +77,12 @@ from std_msgs.msg import Float64MultiArray
 from aac_ros import topics
 from aac_ros.cdr import ClockEncoder, Float64ArrayDecoder, JointStateEncoder
 from aac_ros.errors import UserError
-from aac_ros.nodes.common import (ERROR, OK, PROGRESS_QOS, STATE_PUB_QOS,
-                                  STATE_QOS, WARN, Diagnostics, declare, declare_cpu_affinity,
-                                  declare_realtime_priority, declare_model, non_negative, one_of,
-                                  positive, quiet_on_shutdown, refuse_second_stack, run_node,
-                                  set_attribute,
-                                  stamp_key_ns, steady_clock, topic_name)
+from aac_ros.nodes.common import (Diagnostics, ERROR, OK, PROGRESS_QOS, STATE_PUB_QOS, STATE_QOS,
+                                  WARN, declare_model, refuse_second_stack, stamp_key_ns,
+                                  steady_clock)
+from aac_ros.nodes.params import (declare, declare_cpu_affinity, declare_realtime_priority,
+                                  non_negative, one_of, positive, set_attribute, topic_name)
+from aac_ros.nodes.runtime import quiet_on_shutdown, run_node
 
 
 LATENCY_RING = 4096  # realtime: state → command latencies kept for the statistics
@@ -92,7 +92,7 @@ class SimArm(Node):
     """The simulated arm node (see the module docstring)."""
 
     NODE_NAME = "sim_arm"
-    PREFER_EVENTS_EXECUTOR = True  # see aac_ros.nodes.common.make_executor
+    PREFER_EVENTS_EXECUTOR = True  # see aac_ros.nodes.runtime.make_executor
 
     def __init__(self) -> None:
         super().__init__(self.NODE_NAME)

@@ -48,9 +48,10 @@ from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
 from aac_ros import topics
-from aac_ros.nodes.common import (GOAL_QOS, LATCHED_QOS, MARKER_QOS, STATE_QOS, LatestMessage,
-                                  declare, declare_model, non_negative, positive, run_node,
-                                  set_stamp_ns, stamp_to_ns, steady_clock, topic_name)
+from aac_ros.nodes.common import (GOAL_QOS, LATCHED_QOS, LatestMessage, MARKER_QOS, STATE_QOS,
+                                  declare_model, set_stamp_ns, stamp_to_ns, steady_clock)
+from aac_ros.nodes.params import declare, non_negative, positive, topic_name
+from aac_ros.nodes.runtime import run_node
 
 NODE_NAME = "viz"
 _KIND = {"box": Marker.CUBE, "cylinder": Marker.CYLINDER, "sphere": Marker.SPHERE}
