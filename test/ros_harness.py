@@ -3,7 +3,7 @@
 * :class:`Stack` starts the nodes (``python -m aac_ros.cli run EXE --ros-args ...``) in lockstep
   (sim time from the sim's ``/clock``) or real time as an :class:`aac_ros.procs.NodeGroup` (the
   package's one process supervisor; :class:`NodeProcess` and :func:`stop_all` are re-exported
-  from there), owns a :class:`~aac_ros.bench.loop.Probe` (rclpy node in a background thread
+  from there), owns a :class:`~aac_ros.bench.probe.Probe` (rclpy node in a background thread
   recording ``/diagnostics``, joint states, commands and policies, and publishing goals), and
   stops everything in :meth:`Stack.close` (the recorder last; SIGINT, then SIGTERM, then
   SIGKILL).
@@ -23,7 +23,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from aac_ros.bench.loop import Probe, Status
+from aac_ros.bench.probe import Probe, Status
 from aac_ros.procs import NodeGroup, NodeProcess, rss_kib, stop_all  # noqa: F401 - re-exported
 
 PY = sys.executable

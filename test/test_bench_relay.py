@@ -1,7 +1,7 @@
 """The bench's rclpy relay (``aac_ros.bench.relay``) drives the lockstep sim on its own.
 
 Real processes over real DDS, started as ``aac-ros bench loop`` starts them
-(:class:`~aac_ros.bench.loop.NodeProcess` with ``module=``): sim_arm in lockstep only steps when
+(:class:`~aac_ros.procs.NodeProcess` with ``module=``): sim_arm in lockstep only steps when
 the command for its current state arrives (matched by the stamp key in ``layout.data_offset``),
 so sim ticks advancing (stale commands only for re-published states) and zero commands of one
 value per joint show the relay answers every state with the right key and nothing else.
@@ -13,7 +13,8 @@ import time
 
 import numpy as np
 
-from aac_ros.bench.loop import NodeProcess, Probe, stop_all
+from aac_ros.bench.probe import Probe
+from aac_ros.procs import NodeProcess, stop_all
 
 
 def test_relay_answers_each_state_with_its_key(tmp_path) -> None:

@@ -40,7 +40,7 @@ import numpy as np
 
 from aac_ros import topics
 from aac_ros.bench.common import machine, progress, versions, write_json
-from aac_ros.bench.loop import Probe, _random_goal, isolate_domain
+from aac_ros.bench.probe import Probe, isolate_domain, random_goal
 from aac_ros.errors import UserError
 from aac_ros.procs import NodeGroup
 
@@ -149,7 +149,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     def send_goal() -> None:
         gid = f"soak-{counter[0]}"
         counter[0] += 1
-        t = probe.send_goal(model.joint_names, [_random_goal(model, rng, args.flight)],
+        t = probe.send_goal(model.joint_names, [random_goal(model, rng, args.flight)],
                             [args.flight], goal_id=gid)
         sent.append((gid, t))
 
