@@ -31,7 +31,9 @@ def _clean_copy(dst: Path) -> None:
             shutil.copy2(ROOT / f, dst / f)
 
 
-def test_colcon_build_installs_executables_and_ament_index(tmp_path):
+def colcon_install(tmp_path: Path) -> tuple[Path, dict[str, str]]:
+    """``colcon build`` of a clean copy in ``tmp_path/ws``: the install prefix, and the
+    environment ``source install/setup.bash`` would give (ament index, PYTHONPATH)."""
     colcon = Path(sys.executable).parent / "colcon"
     if not colcon.exists():
         colcon = shutil.which("colcon")
@@ -47,17 +49,23 @@ def test_colcon_build_installs_executables_and_ament_index(tmp_path):
                        cwd=ws, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     prefix = ws / "install" / "aac_ros"
+    site = next((prefix / "lib").glob("python3*/site-packages"))
+    env["AMENT_PREFIX_PATH"] = f"{prefix}{os.pathsep}{env.get('AMENT_PREFIX_PATH', '')}"
+    env["PYTHONPATH"] = str(site)
+    return prefix, env
+
+
+def test_colcon_build_installs_executables_and_ament_index(tmp_path):
+    prefix, env = colcon_install(tmp_path)
     for exe in EXES:
         path = prefix / "lib" / "aac_ros" / exe
         assert path.is_file() and os.access(path, os.X_OK), path
     assert (prefix / "share" / "ament_index" / "resource_index" / "packages" / "aac_ros").is_file()
     assert (prefix / "share" / "aac_ros" / "package.xml").is_file()
     assert (prefix / "share" / "aac_ros" / "config" / "human_arm.urdf").is_file()
-    site = next((prefix / "lib").glob("python3*/site-packages"))
+    site = Path(env["PYTHONPATH"])
     # What `ros2 run aac_ros planner` does: resolve the prefix through the ament index, then
     # the executable under lib/aac_ros; the installed code (not this checkout) must be used.
-    env["AMENT_PREFIX_PATH"] = f"{prefix}{os.pathsep}{env.get('AMENT_PREFIX_PATH', '')}"
-    env["PYTHONPATH"] = str(site)
     probe = ("from ament_index_python.packages import get_package_prefix\n"
              "import os, aac_ros, aac_ros.paths\n"
              "print(get_package_prefix('aac_ros'))\n"

@@ -4,8 +4,9 @@
 * The node list the file derives from its arguments (its pure ``node_specs``; always runs).
 * With ``launch`` / ``launch_ros`` importable (a ROS 2 machine): ``generate_launch_description``
   declares the arguments, and the Nodes it creates for given arguments have the right
-  package, executables, names, parameter files and parameters. Skipped otherwise (no
-  ``launch`` on PyPI).
+  package, executables, names, parameter files and parameters; and the installed file, run by
+  ``launch`` as ``ros2 launch aac_ros aac.launch.py`` does, gives a working stack: a goal sent
+  to it is acknowledged and reached. Skipped otherwise (no ``launch`` on PyPI).
 """
 from __future__ import annotations
 
@@ -151,3 +152,66 @@ def effective_parameters(param_files: list[str], node: str) -> dict:
         for key in ("/**", f"/**/{node}", node, f"/{node}"):
             out.update((data.get(key) or {}).get("ros__parameters", {}))
     return out
+
+
+LAUNCH_RUNNER = """
+import sys
+from launch import LaunchService
+from launch.actions import IncludeLaunchDescription
+from launch.launch_description_sources import PythonLaunchDescriptionSource
+
+service = LaunchService()
+service.include_launch_description(IncludeLaunchDescription(
+    PythonLaunchDescriptionSource(sys.argv[1])))
+sys.exit(service.run())
+"""
+
+
+@pytest.mark.skipif(not (_have("launch") and _have("launch_ros")),
+                    reason="launch / launch_ros not importable (ROS 2 only, not on PyPI)")
+def test_installed_launch_file_runs_a_stack_that_reaches_a_goal(tmp_path, ros_env):
+    """``colcon build``, then the installed launch file with its defaults (lockstep sim,
+    controller, planner) as ``ros2 launch`` runs it; a goal is accepted and reached."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    import rclpy
+
+    from aac_ros.nodes.send_goal import GoalClient
+    from test_colcon import colcon_install
+
+    prefix, env = colcon_install(tmp_path)
+    env.update({k: ros_env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    launch_file = prefix / "share" / "aac_ros" / "launch" / "aac.launch.py"
+    proc = subprocess.Popen([sys.executable, "-c", LAUNCH_RUNNER, str(launch_file)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("test_launch_run", context=ctx)
+    try:
+        client = GoalClient(node)
+        assert client.wait_until(lambda: proc.poll() is not None or (
+            client.planner_ready() and client.state_ns >= 0), 180.0), "stack not up"
+        assert proc.poll() is None, proc.stdout.read()[-3000:]
+        names = list(client.posture)
+        target = [client.posture[n] for n in names]
+        elbow = names.index("elbow_flexion")
+        target[elbow] = 1.0
+        ack = client.send("launched-1", names, [target], [0.8], 0, timeout=30.0)
+        assert ack is not None and ack.accepted, ack
+        assert client.wait_until(lambda: abs(client.posture["elbow_flexion"] - 1.0) < 1e-3
+                                 and proc.poll() is None, 60.0), client.posture
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGINT)
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(10)
+    assert proc.returncode == 0, proc.stdout.read()[-3000:]
