@@ -393,6 +393,9 @@ class Controller(Node):
         return float(np.median(d)), float(np.percentile(d, 99))
 
     def _log_plan(self, policy) -> None:
+        """A plan was taken (not a re-plan of it): logged, and its id kept for the reports
+        (a plan can start and end between two of them)."""
+        self.plan_id = policy.plan_id
         if policy.is_cancel:
             self.get_logger().info(f"plan {policy.plan_id}: cancel; holding the posture")
         else:

@@ -39,7 +39,7 @@ from aac_ros.errors import UserError
 from aac_ros.nodes.common import DIAG_QOS, GOAL_QOS, STATE_QOS, set_stamp_ns, stamp_to_ns
 
 #: Longest wait (s) for a goal publisher to match every subscription seen on the graph.
-MATCH_TIMEOUT = 5.0
+MATCH_TIMEOUT = 15.0
 #: How long (s) the graph's subscription count and the matched count must be steady first.
 SETTLE_S = 0.5
 #: How long (s) after start-up the graph is taken to show every participant.
@@ -168,6 +168,17 @@ class GoalClient:
         return (key[1] >= max(1, subs) and now - seen[1] >= SETTLE_S
                 and now - self._created >= DISCOVERY_S)
 
+    def _matched_or_warn(self, publisher, timeout: float) -> None:
+        """Wait for :meth:`matched_all`; if it does not come, say so (a recorder may miss the
+        message) and publish anyway."""
+        wait = min(timeout, MATCH_TIMEOUT)
+        if not self.wait_for_subscribers(publisher, wait):
+            subs = len(self.node.get_subscriptions_info_by_topic(publisher.topic_name))
+            print(f"send_goal: warning: {publisher.get_subscription_count()} of {subs} "
+                  f"subscriptions of {publisher.topic_name} matched after {wait:g} s; "
+                  "publishing anyway (a subscriber that has not matched misses this goal)",
+                  file=sys.stderr)
+
     def wait_for_subscribers(self, publisher, timeout: float) -> bool:
         """Wait (at most ``timeout`` s) until :meth:`matched_all`: a message published once
         before a subscription has matched is lost to it (volatile QoS), e.g. to the recorder.
@@ -199,7 +210,7 @@ class GoalClient:
             pt.time_from_start = Duration(sec=sec, nanosec=nsec)
             msg.points.append(pt)
         self._acks.pop(goal_id, None)
-        self.wait_for_subscribers(self._pub, min(timeout, MATCH_TIMEOUT))
+        self._matched_or_warn(self._pub, timeout)
         self._pub.publish(msg)
         self.wait_until(lambda: goal_id in self._acks, timeout)
         return self._acks.get(goal_id)
@@ -208,7 +219,7 @@ class GoalClient:
                    timeout: float = 10.0) -> Ack | None:
         """Publish a hand goal (the model's root frame, m) and wait for the planner's
         acknowledgement (goal id ``point-<k>``, the first new one; None on timeout)."""
-        self.wait_for_subscribers(self._point_pub, min(timeout, MATCH_TIMEOUT))
+        self._matched_or_warn(self._point_pub, timeout)
         msg = PointStamped()
         set_stamp_ns(msg.header.stamp, start_ns)
         msg.header.frame_id = frame_id
