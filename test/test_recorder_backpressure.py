@@ -6,8 +6,9 @@ be. The bag is read back with ``rosbags``.
 
 * Frozen for less than ``lockstep_recorder_timeout``: the sim waits (it steps at most
   ``lockstep_recorder_window`` steps ahead of what the recorder has written); afterwards every
-  state stamp from the first to the last is in the bag exactly once, every state's command is
-  there, and the recorder reports no loss.
+  state stamp from the first to the last is in the bag, each once but for the states the sim's
+  watchdog re-published (its summary at exit counts them), every state's command is there,
+  and the recorder reports no loss.
 * Frozen for longer: the sim steps on without it (a warning says so) and the recorder counts
   exactly the states that are missing from its bag (none if the writer's and reader's DDS
   histories, 1000 deep, covered what it missed).
@@ -15,6 +16,7 @@ be. The bag is read back with ``rosbags``.
 from __future__ import annotations
 
 import json
+import re
 import signal
 import time
 from pathlib import Path
@@ -65,6 +67,13 @@ def _finish(stack: Stack) -> None:
     assert stack.stop("recorder") == 0, stack.logs()
 
 
+def _republished(sim_stderr: str) -> int:
+    """The sim's count of watchdog re-publications, from its summary line at exit."""
+    found = re.findall(r"sim_arm: stopped at .*?: (\d+) states re-published", sim_stderr)
+    assert found, sim_stderr[-2000:]
+    return int(found[-1])
+
+
 def _bag_states(bag: Path) -> tuple[np.ndarray, list[int], dict]:
     msgs = _rosbags(bag)
     stamps = np.array([m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
@@ -90,17 +99,19 @@ def test_frozen_recorder_slows_the_loop_and_loses_nothing(tmp_path: Path,
             timeout=30)
         assert waited is not None, stack.logs()
         _finish(stack)
+        republished = _republished(stack["sim_arm"].stderr())
     finally:
         stack.close()
     stamps, keys, meta = _bag_states(stack.bag_path)
     unique = np.unique(stamps)
     assert unique[-1] - unique[0] > 1_000_000_000      # more than a second of sim time
-    # every state from the first to the last, each once (lockstep states are not repeated
-    # while the sim waits for the recorder)
+    # every state from the first to the last, none missing
     assert np.array_equal(np.diff(unique), np.full(len(unique) - 1, DT_NS)), "gaps in states"
-    # repeated: only the first state, re-published until the controller had connected
+    # each once, but for the states the sim's watchdog re-published (no command within
+    # lockstep_timeout: the first state until the controller connected, or a controller
+    # starved of CPU): waiting for the recorder repeats none
     values, counts = np.unique(stamps, return_counts=True)
-    assert set(values[counts > 1]) <= {unique[0]}, values[counts > 1]
+    assert int((counts - 1).sum()) <= republished, (values[counts > 1], republished)
     # every state's command (but perhaps the last, unanswered when the sim stopped)
     missing = {stamp_key_ns(int(t)) for t in unique[:-1]} - set(keys)
     assert not missing, f"{len(missing)} commands missing"

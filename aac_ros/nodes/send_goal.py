@@ -27,6 +27,7 @@ import rclpy
 from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import PointStamped
 from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.duration import Duration as RclpyDuration
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
@@ -179,6 +180,17 @@ class GoalClient:
                   "publishing anyway (a subscriber that has not matched misses this goal)",
                   file=sys.stderr)
 
+    def _delivered_or_warn(self, publisher, timeout: float) -> None:
+        """Wait until every matched subscription has acknowledged the goal (reliable QoS;
+        at most ``timeout``, up to :data:`MATCH_TIMEOUT` s). The planner's answer means only
+        the planner has it: over a lossy link the recorder's copy may still be in
+        re-transmission, and it would be lost with this process."""
+        wait = min(timeout, MATCH_TIMEOUT)
+        if not publisher.wait_for_all_acked(RclpyDuration(seconds=wait)):
+            print(f"send_goal: warning: {publisher.topic_name}: not every subscription "
+                  f"acknowledged the goal within {wait:g} s (a recorder may miss it)",
+                  file=sys.stderr)
+
     def wait_for_subscribers(self, publisher, timeout: float) -> bool:
         """Wait (at most ``timeout`` s) until :meth:`matched_all`: a message published once
         before a subscription has matched is lost to it (volatile QoS), e.g. to the recorder.
@@ -213,6 +225,7 @@ class GoalClient:
         self._matched_or_warn(self._pub, timeout)
         self._pub.publish(msg)
         self.wait_until(lambda: goal_id in self._acks, timeout)
+        self._delivered_or_warn(self._pub, timeout)
         return self._acks.get(goal_id)
 
     def send_point(self, xyz: Sequence[float], start_ns: int = 0, frame_id: str = "",
@@ -232,6 +245,7 @@ class GoalClient:
 
         self._point_pub.publish(msg)
         self.wait_until(lambda: new_ack() is not None, timeout)
+        self._delivered_or_warn(self._point_pub, timeout)
         return new_ack()
 
 

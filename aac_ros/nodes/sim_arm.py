@@ -63,6 +63,7 @@ read-only: restart the node to change them (:func:`aac_ros.nodes.params.declare`
 from __future__ import annotations
 
 import struct
+import sys
 import threading
 import time
 from typing import Any
@@ -481,10 +482,27 @@ class SimArm(Node):
             time.sleep(wait * 1e-9)
 
     def close(self) -> None:
-        """Stop the real-time loop thread (called by ``run_node``)."""
+        """Stop the real-time loop thread; print the run's summary line on stderr (called by
+        ``run_node``, also after the context has shut down: no logger)."""
         if self.mode == "realtime":
             self._timer.cancel()
             self._timer.join(1.0)
+        print(self.summary(), file=sys.stderr, flush=True)
+
+    def summary(self) -> str:
+        """One line: how far the run got and what the loop had to do about it."""
+        t = self._t_ns * 1e-9 if self.mode == "lockstep" else self.sim.t
+        line = (f"sim_arm: stopped at t = {t:.3f} s ({self.mode}, {self.ticks} steps): "
+                f"{self.republished} states re-published, {self.nonfinite_commands} non-finite "
+                f"commands refused, {self.clipped_commands} clipped, {self.bad_commands} of "
+                f"wrong length")
+        if self.mode == "lockstep":
+            line += (f", {self.recorder_waits} waits for the recorder "
+                     f"({self.recorder_wait_s:.1f} s), {self.recorder_timeouts} timeouts")
+        else:
+            line += (f", {self.missing_commands} states unanswered, "
+                     f"{self.safe_ticks} ticks of safe action")
+        return line + (f"; {self.diverged}" if self.diverged else "")
 
     def _lockstep_watchdog(self) -> None:
         if self._recorder_hold_since:  # waiting for the recorder, not for a command
