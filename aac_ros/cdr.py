@@ -157,6 +157,39 @@ class JointStateDecoder:
         return True
 
 
+def _float64_array_layout(data: bytes) -> tuple[int, int, int] | None:
+    """Where a little-endian ``std_msgs/Float64MultiArray`` keeps ``layout.data_offset``, how
+    many values it has and where they start; None if ``data`` is not one."""
+    if not _little_endian_cdr(data):
+        return None
+    try:
+        (n_dim,) = _U32.unpack_from(data, 4)
+        o = 8
+        for _ in range(n_dim):
+            _, o = _string(data, o)                    # label
+            o = _align(o, 4) + 8                       # size, stride
+        offset_at = _align(o, 4)
+        count_at = offset_at + 4
+        (count,) = _U32.unpack_from(data, count_at)
+        data_at = _align(count_at + 4, 8) if count else count_at + 4
+    except (struct.error, ValueError, UnicodeDecodeError):
+        return None
+    if not 0 <= len(data) - (data_at + 8 * count) < 8:
+        return None
+    return offset_at, count, data_at
+
+
+def float64_array_values(data: bytes) -> np.ndarray | None:
+    """The ``data`` of a ``std_msgs/Float64MultiArray`` in CDR bytes, as a read-only view of
+    those bytes (no copy, any length); None if they are not little-endian CDR of one (the
+    caller may then fall back to rclpy's deserialiser)."""
+    found = _float64_array_layout(data)
+    if found is None:
+        return None
+    _, count, data_at = found
+    return np.frombuffer(data, np.float64, count, data_at)
+
+
 class Float64ArrayDecoder:
     """``std_msgs/Float64MultiArray`` CDR → ``layout.data_offset`` and ``data`` (length n).
 
@@ -189,25 +222,12 @@ class Float64ArrayDecoder:
         return True
 
     def _parse(self, data: bytes) -> bool:
-        if not _little_endian_cdr(data):
+        found = _float64_array_layout(data)
+        if found is None or found[1] != self.n:
             return False
-        try:
-            (n_dim,) = _U32.unpack_from(data, 4)
-            o = 8
-            for _ in range(n_dim):
-                _, o = _string(data, o)                    # label
-                o = _align(o, 4) + 8                       # size, stride
-            offset_at = _align(o, 4)
-            count_at = offset_at + 4
-            (count,) = _U32.unpack_from(data, count_at)
-            data_at = _align(count_at + 4, 8) if count else count_at + 4
-        except (struct.error, ValueError, UnicodeDecodeError):
-            return False
-        if count != self.n or not 0 <= len(data) - (data_at + 8 * count) < 8:
-            return False
-        self._offset_at, self._data_at = offset_at, data_at
+        self._offset_at, _, self._data_at = found
         self._size = len(data)
-        self._prefix = bytes(data[4:offset_at])
+        self._prefix = bytes(data[4:self._offset_at])
         return True
 
 

@@ -180,7 +180,7 @@ CONTROLLER_REASONS = (STATE_NOT_FINITE, STATE_OUT_OF_RANGE, STATE_UNUSABLE, STAM
 #: A policy the controller refuses (:class:`aac_ros.core.safety.PolicyRejected`; its ERROR's
 #: ``reason`` is ``"<code>: <text>"``).
 POLICY_REASONS = ("joint_count", "dt", "horizon", "bounds", "target_out_of_limits",
-                  "start_time", "malformed")
+                  "start_time", "malformed", "size")
 
 #: ``sim_arm``'s: no command for ``command_timeout`` (real time: the safe action), a command
 #: with NaN/inf refused, the integration diverged (stopped), commands clipped or undecodable.

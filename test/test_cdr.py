@@ -9,7 +9,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from aac_ros.cdr import (ClockEncoder, Float64ArrayDecoder, Float64ArrayEncoder,
-                         JointStateDecoder, JointStateEncoder)
+                         JointStateDecoder, JointStateEncoder, float64_array_values)
 
 
 def _joint_state(names, frame="", sec=12, nsec=345_678_901, effort=True, seed=0):
@@ -81,6 +81,21 @@ def test_float64_array_decoder_equals_rclpy(labels, n):
     wrong = Float64MultiArray(data=[1.0] * (n + 1))
     assert not dec.decode(serialize_message(wrong))
     assert not dec.decode(serialize_message(m)[:-8])
+
+
+@pytest.mark.parametrize("labels", [[], ["step"], ["a", "bcdef", "gh"]])
+@pytest.mark.parametrize("n", [0, 1, 5, 1000])
+def test_float64_array_values_view_what_rclpy_reads(labels, n):
+    m = Float64MultiArray()
+    m.layout.dim = [MultiArrayDimension(label=lab, size=n, stride=n) for lab in labels]
+    m.layout.data_offset = 15
+    m.data = np.random.default_rng(n).normal(size=n).tolist()
+    raw = serialize_message(m)
+    values = float64_array_values(raw)
+    np.testing.assert_array_equal(values, deserialize_message(raw, Float64MultiArray).data)
+    assert values.base is not None and not values.flags.writeable  # a view of the bytes
+    for bad in ([raw[:-8]] if n else []) + [b"\x00\x00" + raw[2:], raw[:6]]:
+        assert float64_array_values(bad) is None
 
 
 @pytest.mark.parametrize("labels", [[], ["joint"], ["a", "bcdef"]])

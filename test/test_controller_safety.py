@@ -158,7 +158,8 @@ def stack(tmp_path_factory):
     # loop: its stamps are the tests' clock
     s = Stack(tmp_path_factory.mktemp("controller_safety"),
               params={"sim_arm": {"lockstep_max_rate": 400.0},
-                      "controller": {"diagnostics_rate": 5.0}},
+                      # a 5 s horizon: the byte cap (6.7 MB) is cheap to exceed over DDS
+                      "controller": {"diagnostics_rate": 5.0, "max_policy_horizon": 5.0}},
               probe_kw={"commands": True, "policies": True})
     try:
         s.wait_running()
@@ -213,6 +214,7 @@ HOSTILE = {
     "gains of 1e300": ("bounds", {"w2": 1e300}),
     "NaN in the body": ("malformed", {"nan": True}),
     "wrong joint count": ("malformed|joint_count", {5: 6.0}),
+    "one value longer than the byte cap": ("size", {"pad": True}),
 }
 
 
@@ -233,6 +235,8 @@ def test_hostile_policy_is_rejected_and_the_arm_keeps_holding(stack, case):
             body[:, :, 1:3 * n + 1] *= value
         elif key == "nan":
             body[5, 2, 3] = np.nan
+        elif key == "pad":  # the longest acceptable message (5 s of full rows), and one more
+            data = np.concatenate([data, np.zeros(8 + n + 5000 * n * C + 1 - data.size)])
         elif value == "+3600":
             data[2] += 3600
         else:
@@ -246,6 +250,35 @@ def test_hostile_policy_is_rejected_and_the_arm_keeps_holding(stack, case):
     assert stack.alive("controller"), stack.logs()
     q_after = current_position(probe)
     assert np.abs(q_after - q_before).max() < 1e-3, "the arm moved on a rejected policy"
+    assert_invariant(probe, m)
+    peer.withdraw()
+
+
+def _peak_rss_mb(pid: int) -> float:
+    """The process's peak resident memory so far (VmHWM), MB."""
+    with open(f"/proc/{pid}/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmHWM")) / 1024
+
+
+def test_small_policy_claiming_a_huge_body_is_refused_without_the_memory(stack):
+    """Per-joint rows (6 values) are expanded into (T, n, 3n) gains: 1 MB that claims 1000
+    joints would need 480 MB. The header is checked first, so it costs nothing."""
+    probe, m, peer = stack.probe, stack.model, stack.peer
+    q_before = _held(stack)
+    pid = stack["controller"].pid
+    peak0 = _peak_rss_mb(pid)
+    n, steps = 1000, 20
+    data = np.zeros(8 + n + steps * n * 6)
+    data[:8] = (2.0, 91_000, 0, 0, 1e-3, n, steps, 6)
+    for k in range(3):
+        data[1] = 91_000 + k
+        since = time.perf_counter()
+        peer.policy(data)
+        st = controller_status(probe, lambda s: "bad policy" in s.message, since=since)
+        assert st is not None and "joint_count" in st.values.get("reason", ""), stack.logs()
+    assert stack.alive("controller"), stack.logs()
+    assert _peak_rss_mb(pid) - peak0 < 100, (peak0, _peak_rss_mb(pid))  # one would be 480 MB
+    assert np.abs(current_position(probe) - q_before).max() < 1e-3
     assert_invariant(probe, m)
     peer.withdraw()
 

@@ -227,6 +227,8 @@ def test_hand_goal_posture_reaches_the_point_near_the_current_posture(arm):
 @pytest.mark.parametrize("xyz, reason, fragment", [
     ([2.0, 0.0, 0.0], "unreachable", "mm away"),
     ([0.3, float("nan"), 0.0], "not_finite", "finite"),
+    ([1e308, 1e308, 1e308], "unreachable", "m"),   # finite, but the IK's arithmetic overflows
+    ([-1e200, 0.0, 1e200], "unreachable", "m"),
 ])
 def test_hand_goal_posture_rejects_with_a_reason(arm, xyz, reason, fragment):
     from aac_ros.core.goal import hand_goal_posture

@@ -228,13 +228,17 @@ def test_read_only_parameter_is_refused_with_a_reason(stack, node_name, name, va
 
 
 @pytest.mark.parametrize("node_name, name, value, fragment", [
-    ("planner", "max_horizon", -1.0, "must be > 0"),
+    ("planner", "max_horizon", -1.0, "must be in [0.001, 3600] s"),
+    # a time beyond a ROS duration's range: refused, not a planner that can no longer answer
+    ("planner", "delivery_timeout", 1e300, "must be in [0, 60] s"),
+    ("planner", "max_start_delay", 1e10, "must be in [0, 3600] s"),
     ("planner", "max_horizon", "long", "must be a number"),
     ("planner", "p_angle", -5.0, "must be >= 0"),
     ("planner", "q", 0, "must be > 0"),
     ("planner", "plan_decimation", 2.5, "must be an integer"),
     ("sim_arm", "safe_damping", "strong", "must be a number"),
-    ("sim_arm", "command_timeout", 0.0, "must be > 0"),
+    ("sim_arm", "command_timeout", 0.0, "must be in [0.001, 60] s"),
+    ("sim_arm", "lockstep_max_rate", 1e300, "must be in [0, 1e+06] Hz"),
 ])
 def test_runtime_parameter_with_a_bad_value_is_refused(stack, node_name, name, value,
                                                        fragment):

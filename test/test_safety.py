@@ -168,6 +168,25 @@ def test_header_fields_out_of_bounds_are_rejected(arm, reach):
     assert err.value.reason == "horizon"
 
 
+def test_byte_cap_is_the_longest_acceptable_policy(arm, reach):
+    """The cap is the length of a full-row policy of exactly ``max_policy_horizon``: that one
+    passes the structural checks, one step more is too long."""
+    ctl, _ = make(arm, max_policy_horizon=0.5)
+    steps = int(round(0.5 / DT))
+    longest = _mutated(reach, w1=lambda w: np.resize(w, (steps,) + w.shape[1:]),
+                       w2=lambda w: np.resize(w, (steps,) + w.shape[1:]),
+                       xi=lambda x: np.resize(x, (steps,) + x.shape[1:]),
+                       gate=lambda g: np.resize(g, (steps,)))
+    data = longest.to_array("full")
+    assert ctl.limits.max_policy_values == data.size
+    ctl.parse_policy(data)  # accepted: no exception
+    one_more = _mutated(longest, w1=lambda w: np.concatenate([w, w[-1:]]),
+                        w2=lambda w: np.concatenate([w, w[-1:]]),
+                        xi=lambda x: np.concatenate([x, x[-1:]]),
+                        gate=lambda g: np.concatenate([g, g[-1:]]))
+    assert one_more.to_array("full").size > ctl.limits.max_policy_values
+
+
 def test_policy_start_far_ahead_or_over_is_rejected_and_the_plan_stays(arm, reach):
     ctl, _ = make(arm)
     q, v = rest(arm)

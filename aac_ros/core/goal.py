@@ -276,6 +276,10 @@ def hand_goal_posture(model, target_xyz: Sequence[float], q_posture: np.ndarray,
         return model.inverse_kinematics(xyz, q_posture, tol=tol)
     except IKError as exc:
         raise GoalRejected("unreachable", str(exc)) from None
+    except (np.linalg.LinAlgError, FloatingPointError, OverflowError) as exc:
+        # a finite point so far away that the IK's arithmetic overflows (1e308 m)
+        raise GoalRejected("unreachable", f"hand target {xyz.tolist()} m: no IK solution "
+                           f"({exc})") from None
 
 
 # --------------------------------------------------------------------------------------------

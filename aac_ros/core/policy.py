@@ -56,6 +56,14 @@ PER_JOINT_COEFFICIENTS = 6
 HEADER_FIXED = 8
 
 
+def message_values(n: int, steps: int, per_joint: bool = False) -> int:
+    """Length (float64 values) of the flat message of an ``n``-joint, ``steps``-step policy:
+    ``H + T·n·C``, with ``H = HEADER_FIXED + n`` and ``C = 6`` (per-joint rows) or
+    ``3n + 3`` (full rows)."""
+    C = PER_JOINT_COEFFICIENTS if per_joint else 3 * n + 3
+    return HEADER_FIXED + n + steps * n * C
+
+
 MAX_JOINTS = 1000         #: bounds of the header's counts (a parser limit, not a policy check)
 MAX_STEPS = 2**31 - 1
 
@@ -252,9 +260,9 @@ class Policy:
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"bad policy step dt={dt}")
         H = HEADER_FIXED + n
-        if data.size != H + T * n * expected_C:
+        if data.size != message_values(n, T, per_joint):
             raise ValueError(f"policy message has {data.size} values, expected "
-                             f"{H + T * n * expected_C}")
+                             f"{message_values(n, T, per_joint)}")
         if not np.all(np.isfinite(data)):
             raise ValueError("policy message contains NaN or inf")
         body = data[H:].reshape(T, n, expected_C)

@@ -40,7 +40,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from aac_ros.core import tick
-from aac_ros.core.policy import Policy, PolicyTracker
+from aac_ros.core.policy import HEADER_FIXED, Policy, PolicyTracker, message_values
 # reason codes (README "Safety"; on /diagnostics as `fault` / `reason`): the contract's
 from aac_ros.topics import (CLOCK_JUMPED, CLOCK_RESTARTED, INTERNAL_ERROR, STAMP_BACKWARDS,
                             STAMP_FROZEN, STAMP_LEAP, STATE_NOT_FINITE, STATE_OUT_OF_RANGE,
@@ -123,6 +123,45 @@ class SafetyLimits:
     @property
     def max_policy_steps(self) -> int:
         return int(round(self.max_policy_horizon / self.dt))
+
+    @property
+    def max_policy_values(self) -> int:
+        """The byte cap (÷ 8) of a policy message: the length of the longest acceptable one,
+        ``max_policy_steps`` of full rows for this arm (:func:`~aac_ros.core.policy.
+        message_values`). A longer message is refused unread."""
+        return message_values(len(self.lower), self.max_policy_steps)
+
+
+def check_policy_size(values: int, limits: SafetyLimits) -> None:
+    """The byte cap: a message of ``values`` float64 values longer than the longest acceptable
+    policy (:attr:`SafetyLimits.max_policy_values`) raises :class:`PolicyRejected` ``size``."""
+    cap = limits.max_policy_values
+    if values > cap:
+        raise PolicyRejected("size", f"{8 * values} bytes, more than the {8 * cap} of the "
+                             f"longest acceptable policy (max_policy_horizon "
+                             f"{limits.max_policy_horizon:g} s, {len(limits.lower)} joints)")
+
+
+def check_policy_header(data: np.ndarray, limits: SafetyLimits) -> None:
+    """Checks on the flat message before its body is read: the byte cap, the joint count and
+    the horizon the header claims. (A body is expanded into ``(T, n, 3n)`` gains: a small
+    per-joint message that claims 1000 joints would otherwise need gigabytes.)
+
+    Raises
+    ------
+    PolicyRejected
+        ``size``, ``joint_count`` or ``horizon``.
+    """
+    check_policy_size(data.size, limits)
+    if data.size < HEADER_FIXED:
+        return  # too short: the parser says so
+    n, steps = data[5], data[6]
+    if n != len(limits.lower):
+        raise PolicyRejected("joint_count", f"policy has {n:g} joints, the arm has "
+                             f"{len(limits.lower)}")
+    if not steps <= limits.max_policy_steps:
+        raise PolicyRejected("horizon", f"policy has {steps:g} steps, more than "
+                             f"max_policy_horizon {limits.max_policy_horizon:g} s allows")
 
 
 def check_policy(policy: Policy, limits: SafetyLimits) -> None:
@@ -318,6 +357,8 @@ class SafeController:
         Touches no state of this object: may run in another thread (a large policy is then
         parsed without stalling the control loop). Raises :class:`PolicyRejected`.
         """
+        data = np.asarray(data, dtype=float)
+        check_policy_header(data, self.limits)
         try:
             policy = Policy.from_array(data)
         except ValueError as exc:

@@ -74,14 +74,14 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from aac_ros import topics
-from aac_ros.cdr import Float64ArrayEncoder, JointStateDecoder
+from aac_ros.cdr import Float64ArrayEncoder, JointStateDecoder, float64_array_values
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import (ClockCheck, Diagnostics, ERROR, JointStateView, LATCHED_QOS, OK,
                                   OnDemandSimTime, STATE_PUB_QOS, STATE_QOS, WARN, declare_model,
                                   stamp_key_ns, stamp_to_ns, steady_clock)
-from aac_ros.nodes.params import (declare, declare_cpu_affinity, declare_realtime_priority,
+from aac_ros.nodes.params import (between, declare, declare_cpu_affinity, declare_realtime_priority,
                                   non_negative, positive, topic_name)
-from aac_ros.nodes.runtime import run_node
+from aac_ros.nodes.runtime import quiet_on_shutdown, run_node
 
 RING = 4096  # compute-time samples kept for the statistics
 FAULT_REPORT_PERIOD_NS = 200_000_000  # at most this often an immediate fault report (steady)
@@ -170,7 +170,8 @@ class Controller(Node):
                             "published torques", check=topic_name)
         policy_topic = declare(self, "policy_topic", topics.POLICY, "subscribed AAC policy "
                                "(transient local)", check=topic_name)
-        diag_rate = declare(self, "diagnostics_rate", 1.0, "diagnostics rate, Hz", check=positive)
+        diag_rate = declare(self, "diagnostics_rate", 1.0, "diagnostics rate, Hz, in "
+                            "[0.01, 1000]", check=between(0.01, 1000.0, "Hz"))
         self.realtime_priority = declare_realtime_priority(self)
         self.cpu_affinity = declare_cpu_affinity(self)
 
@@ -241,13 +242,18 @@ class Controller(Node):
         # The worker holds the GIL while numpy copies; with the default 5 ms switch interval a
         # tick could wait that long for it (4 ms measured with a 5 s plan; 0.2 ms at 0.1 ms)
         sys.setswitchinterval(1e-4)
+        # One message waits for the parser at most: a newer one replaces it (counted), so a
+        # flood of policies neither queues up memory nor delays the newest.
         self._parser = ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy_parser")
         self._parsed_lock = threading.Lock()
         self._parsed: list = []
+        self._waiting_policy = None     # the message data the parser will take next
+        self.superseded_policies = 0    # replaced while waiting for the parser, never parsed
         self._last_parsed = None  # (flat array, policy) of the last good one (parser thread)
 
         self._cmd_pub = self.create_publisher(Float64MultiArray, cmd_topic, STATE_PUB_QOS)
-        self.create_subscription(Float64MultiArray, policy_topic, self._on_policy, LATCHED_QOS)
+        self.create_subscription(Float64MultiArray, policy_topic, self._on_policy, LATCHED_QOS,
+                                 raw=True)
         self.create_subscription(JointState, state_topic, self._on_state, STATE_QOS, raw=True)
         self.diag = Diagnostics(self, topics.DIAG_CONTROLLER)
         # the clock only stamps diagnostics: no callback per /clock message (sim time)
@@ -255,8 +261,11 @@ class Controller(Node):
         self._clock_check = ClockCheck(self, self.diag)  # /clock vs use_sim_time: warn once
         steady = steady_clock()
         self._check_period = self.state_timeout / 4.0
-        self._watchdog_timer = self.create_timer(self._check_period, self._watchdog, clock=steady)
-        self.create_timer(1.0 / diag_rate, self._publish_diagnostics, clock=steady)
+        self._watchdog_timer = self.create_timer(self._check_period,
+                                                 quiet_on_shutdown(self, self._watchdog),
+                                                 clock=steady)
+        self.create_timer(1.0 / diag_rate, quiet_on_shutdown(self, self._publish_diagnostics),
+                          clock=steady)
         self.create_timer(0.05, self._take_parsed, clock=steady)  # also when no states flow
         self.get_logger().info(f"controlling {n} joints ({', '.join(joints)}); hold gains "
                                f"K = [{K[0]:.4g}, {K[1]:.4g}, {K[2]:.4g}]; kernels ready in "
@@ -268,16 +277,39 @@ class Controller(Node):
         self._jump_torque.set_effort_limit(np.asarray(self.model.effort_limit, float) * scale)
 
     def _set_state_timeout(self, timeout: float) -> None:
-        timer = self.create_timer(timeout / 4.0, self._watchdog, clock=steady_clock())
+        timer = self.create_timer(timeout / 4.0, quiet_on_shutdown(self, self._watchdog),
+                                  clock=steady_clock())
         old, self._watchdog_timer = self._watchdog_timer, timer  # the new one first: if it
         self.destroy_timer(old)                                    # failed, the old one stays
         self.state_timeout, self._check_period = timeout, timeout / 4.0
         self._silent_checks = 0
 
     # ---- callbacks --------------------------------------------------------------------------
-    def _on_policy(self, msg: Float64MultiArray) -> None:
-        future = self._parser.submit(self._parse, msg.data)
-        future.add_done_callback(self._parsed_done)
+    def _on_policy(self, raw: bytes) -> None:
+        """Raw CDR: the values are a view of the bytes rclpy took (rclpy's deserialiser, a
+        second copy of a plan, only for a message this reader does not know)."""
+        from aac_ros.core.safety import PolicyRejected, check_policy_size
+
+        values = float64_array_values(raw)
+        try:  # refused unread (the byte cap): no copy, no parse
+            check_policy_size(len(raw) // 8 if values is None else values.size,
+                              self.safe.limits)
+        except PolicyRejected as exc:
+            with self._parsed_lock:
+                self._parsed.append(PolicyRejected(exc.reason, str(exc)))
+            return
+        with self._parsed_lock:
+            queued = self._waiting_policy is not None
+            self._waiting_policy = raw if values is None else values
+            self.superseded_policies += queued
+        if not queued:
+            future = self._parser.submit(self._parse_waiting)
+            future.add_done_callback(self._parsed_done)
+
+    def _parse_waiting(self):
+        with self._parsed_lock:
+            data, self._waiting_policy = self._waiting_policy, None
+        return self._parse(data)
 
     def _parse(self, data):
         """Worker thread: parse and check the structure; returns the policy or the rejection.
@@ -290,17 +322,16 @@ class Controller(Node):
         from aac_ros.core.safety import PolicyRejected
 
         try:
-            arr = (np.frombuffer(data, dtype=np.float64)
-                   if isinstance(data, (bytes, bytearray, memoryview))
-                   else np.asarray(data, dtype=np.float64))
+            arr = (np.asarray(deserialize_message(data, Float64MultiArray).data, np.float64)
+                   if isinstance(data, bytes) else data)
             last = self._last_parsed
             policy = tail_of(arr, *last) if last is not None else None
             if policy is None:
                 policy = self.safe.parse_policy(arr)
             self._last_parsed = None if policy.is_cancel else (arr, policy)
             return policy
-        except PolicyRejected as exc:
-            return exc
+        except PolicyRejected as exc:  # a new one: no traceback that keeps the parse's arrays
+            return PolicyRejected(exc.reason, str(exc))
         except Exception as exc:  # noqa: BLE001 - anything else is a malformed message too
             return PolicyRejected("malformed", f"{type(exc).__name__}: {exc}")
 
@@ -511,6 +542,7 @@ class Controller(Node):
             "cpu_affinity": ",".join(map(str, self.cpu_affinity)) or "all",
             "policies": safe.policies, "bad_policies": safe.rejected_policies,
             "last_policy_error": safe.last_policy_error,
+            "superseded_policies": self.superseded_policies,
             "replans_taken": self.tracker.swaps, "replans_received": safe.replans,
             "replans_ignored": safe.ignored_replans,
             "replans_within_10ms": self.replans_within_10ms,

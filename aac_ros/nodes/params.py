@@ -291,6 +291,13 @@ def non_negative(v: Any) -> str | None:
     return None if v >= 0 else "must be >= 0"
 
 
+def between(lo: float, hi: float, unit: str = "") -> Callable[[Any], str | None]:
+    """Check: ``lo <= v <= hi`` (a time or rate beyond ``hi`` would overflow a ROS duration,
+    or make a timer fire without pause)."""
+    text = f"must be in [{lo:g}, {hi:g}]{' ' + unit if unit else ''}"
+    return lambda v: None if lo <= v <= hi else text
+
+
 def one_of(*choices: str) -> Callable[[Any], str | None]:
     """Check: one of the given strings."""
     return lambda v: None if v in choices else f"must be one of {', '.join(choices)}"

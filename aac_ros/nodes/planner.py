@@ -133,8 +133,8 @@ from aac_ros.nodes.common import (ClockCheck, DIAG_QOS, Diagnostics, ERROR, GOAL
                                   JointStateView, LATCHED_QOS, LatestMessage, OK, OnDemandSimTime,
                                   STATE_QOS, WARN, declare_model, refuse_second_stack, set_stamp_ns,
                                   stamp_to_ns, steady_clock)
-from aac_ros.nodes.params import declare, non_negative, positive, set_attribute, topic_name
-from aac_ros.nodes.runtime import run_node
+from aac_ros.nodes.params import between, declare, non_negative, positive, set_attribute, topic_name
+from aac_ros.nodes.runtime import quiet_on_shutdown, run_node
 
 SLOW_SOLVE_S = 0.02  #: a goal solved slower than this whose start passed starts when published
 #: Delay (s, steady clock) of the one-shot goal timer: a goal callback that finds nothing
@@ -230,10 +230,11 @@ class Planner(Node):
         discount = declare(self, "discount", 0.0, "discount time constant lambda, s "
                            "(0 = no discount)", check=non_negative, on_change=self._set_discount)
         self.max_horizon = declare(self, "max_horizon", 10.0, "longest accepted plan "
-                                   "(last time + task window), s", check=positive,
+                                   "(last time + task window), s, in [0.001, 3600]",
+                                   check=between(1e-3, 3600.0, "s"),
                                    on_change=set_attribute(self, "max_horizon"))
         self.start_tolerance = declare(self, "start_tolerance", 0.1, "accepted start in the "
-                                       "past, s", check=non_negative,
+                                       "past, s, in [0, 3600]", check=between(0.0, 3600.0, "s"),
                                        on_change=set_attribute(self, "start_tolerance"))
         self.decimation = declare(self, "plan_decimation", 10, "publish every k-th step of the "
                                   "expected trajectory on the plan topic", check=positive,
@@ -243,7 +244,8 @@ class Planner(Node):
         point_topic = declare(self, "goal_point_topic", topics.GOAL_POINT, "subscribed hand "
                               "goals (PointStamped, the model's root frame)", check=topic_name)
         self.point_duration = declare(self, "point_goal_duration", 1.0, "a hand goal is "
-                                      "reached this long after its start, s", check=positive,
+                                      "reached this long after its start, s, in "
+                                      "[0.001, 3600]", check=between(1e-3, 3600.0, "s"),
                                       on_change=set_attribute(self, "point_duration"))
         state_topic = declare(self, "joint_states_topic", topics.JOINT_STATES, "subscribed state",
                               check=topic_name)
@@ -251,15 +253,16 @@ class Planner(Node):
                                check=topic_name)
         plan_topic = declare(self, "plan_topic", topics.PLAN, "published expected trajectory",
                              check=topic_name)
-        diag_rate = declare(self, "diagnostics_rate", 1.0, "diagnostics rate, Hz", check=positive)
+        diag_rate = declare(self, "diagnostics_rate", 1.0, "diagnostics rate, Hz, in "
+                            "[0.01, 1000]", check=between(0.01, 1000.0, "Hz"))
         self.delivery_timeout = declare(
             self, "delivery_timeout", 1.0, "before a new policy/plan replaces the latched one, "
             "wait up to this long (s, wall) until every reader has acknowledged the previous "
-            "one; 0 = do not wait", check=non_negative,
+            "one; 0 = do not wait; in [0, 60]", check=between(0.0, 60.0, "s"),
             on_change=set_attribute(self, "delivery_timeout"))
         self.max_start_delay = declare(self, "max_start_delay", 10.0, "latest accepted goal "
-                                       "start after now, s (later: start_too_late)",
-                                       check=non_negative,
+                                       "start after now, s (later: start_too_late), in "
+                                       "[0, 3600]", check=between(0.0, 3600.0, "s"),
                                        on_change=set_attribute(self, "max_start_delay"))
         replan_rate = declare(self, "replan_rate", 0.0, "receding-horizon re-planning during a "
                               "move, Hz of ROS time (0 = off): the remaining plan re-anchored "
@@ -320,12 +323,16 @@ class Planner(Node):
         self._latest_state = LatestMessage(self, JointState, state_topic, STATE_QOS)
         self._sim_time = OnDemandSimTime(self)
         self._clock_check = ClockCheck(self, self.diag)  # /clock vs use_sim_time: warn once
-        self.create_subscription(JointTrajectory, goal_topic, self._on_goal, GOAL_QOS)
+        self.create_subscription(JointTrajectory, goal_topic,
+                                 quiet_on_shutdown(self, self._on_goal), GOAL_QOS)
         self.point_goals = 0                     # hand goals received (their ids: point-<k>)
         self.root_frame = self.model.root_frame  # the frame hand goals are given in
-        self.create_subscription(PointStamped, point_topic, self._on_goal_point, GOAL_QOS)
-        self.create_timer(1.0 / diag_rate, self._publish_diagnostics, clock=steady_clock())
-        self._goal_timer = self.create_timer(GOAL_DELAY_S, self._answer_goals,
+        self.create_subscription(PointStamped, point_topic,
+                                 quiet_on_shutdown(self, self._on_goal_point), GOAL_QOS)
+        self.create_timer(1.0 / diag_rate, quiet_on_shutdown(self, self._publish_diagnostics),
+                          clock=steady_clock())
+        self._goal_timer = self.create_timer(GOAL_DELAY_S,
+                                             quiet_on_shutdown(self, self._answer_goals),
                                              clock=steady_clock())
         self._goal_timer.cancel()  # one-shot: started by a goal callback (_queue)
         self._set_replan_rate(replan_rate)
@@ -353,7 +360,8 @@ class Planner(Node):
 
     def _set_replan_rate(self, rate: float) -> None:
         """Re-plan ``rate`` times per second of ROS time (0 = off): poll at twice the rate."""
-        timer = (self.create_timer(0.5 / rate, self._replan, clock=steady_clock())
+        timer = (self.create_timer(0.5 / rate, quiet_on_shutdown(self, self._replan),
+                                   clock=steady_clock())
                  if rate > 0 else None)
         old, self._replan_timer = self._replan_timer, timer
         if old is not None:
@@ -626,7 +634,13 @@ class Planner(Node):
         """
         if timeout <= 0:
             return
-        if not publisher.wait_for_all_acked(RclpyDuration(nanoseconds=int(timeout * 1e9))):
+        try:
+            acked = publisher.wait_for_all_acked(RclpyDuration(nanoseconds=int(timeout * 1e9)))
+        except Exception as exc:  # noqa: BLE001 - the goal is answered whatever happens here
+            self.get_logger().error(f"{publisher.topic_name}: waiting for the readers failed "
+                                    f"({_one_line(exc)}); replacing the message anyway")
+            return
+        if not acked:
             self.undelivered += 1
             self.get_logger().warning(
                 f"{publisher.topic_name}: the previous message was not acknowledged by every "

@@ -92,9 +92,10 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "compression": ("none", "MCAP chunk compression: none, zstd or lz4"),
     "fsync": (False, "fsync the bag file after every chunk (survives an OS crash)"),
     "queue_depth": (1000, "history depth of each recording subscription"),
-    "poll_period": (0.5, "period in s (steady clock) of the graph poll for new topics"),
+    "poll_period": (0.5, "period in s (steady clock) of the graph poll for new topics, in "
+                         "[0.001, 3600]"),
     "diagnostics_period": (1.0, "period in s (steady clock) of the counts on /diagnostics; "
-                                "0 = off"),
+                                "0 = off, else in [0.001, 3600]"),
     "diagnostics_topic": (topics.DIAGNOSTICS, "topic of the recorder's DiagnosticArray"),
 }
 
@@ -389,11 +390,13 @@ class Recorder(Node):
                             f"got {p['compression']!r}")
         if int(p["queue_depth"]) <= 0:
             raise UserError(f"parameter queue_depth must be > 0, got {p['queue_depth']}")
-        if not float(p["poll_period"]) > 0:
-            raise UserError(f"parameter poll_period must be > 0 s, got {p['poll_period']}")
-        if float(p["diagnostics_period"]) < 0:
-            raise UserError("parameter diagnostics_period must be >= 0 s, "
-                            f"got {p['diagnostics_period']}")
+        if not 1e-3 <= float(p["poll_period"]) <= 3600:
+            raise UserError("parameter poll_period must be in [0.001, 3600] s, "
+                            f"got {p['poll_period']}")
+        if not (float(p["diagnostics_period"]) == 0
+                or 1e-3 <= float(p["diagnostics_period"]) <= 3600):
+            raise UserError("parameter diagnostics_period must be 0 (off) or in [0.001, 3600] "
+                            f"s, got {p['diagnostics_period']}")
 
     # -- selection --------------------------------------------------------------------------
     def selected(self, topic: str) -> bool:

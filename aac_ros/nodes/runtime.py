@@ -82,8 +82,9 @@ def run_nodes(node_classes: Sequence[Callable[[], Node]], args: Sequence[str] | 
     """Run several nodes in this process, one executor, until Ctrl-C / SIGTERM / shutdown.
 
     :func:`run_node` for one node; ``aac-ros compose`` for several (composition). The nodes
-    are created in order; if one fails, those already created are closed and destroyed.
-    The executor is the ``EventsExecutor`` if every node prefers it (see
+    are created in order; if one fails, those already created are closed and destroyed. At
+    the end each node's ``close()`` is called, and its ``summary()`` line, if it has one, is
+    printed on stderr. The executor is the ``EventsExecutor`` if every node prefers it (see
     :func:`make_executor`). Exit codes as :func:`run_node`.
     """
     prog = prog or (getattr(node_classes[0], "NODE_NAME", None) if len(node_classes) == 1
@@ -132,6 +133,12 @@ def run_nodes(node_classes: Sequence[Callable[[], Node]], args: Sequence[str] | 
                 try:
                     close()
                 except Exception:  # noqa: BLE001 - shutting down anyway
+                    pass
+            summary = getattr(node, "summary", None)  # one line on stderr (no logger now)
+            if callable(summary):
+                try:
+                    print(summary(), file=sys.stderr, flush=True)
+                except Exception:  # noqa: BLE001
                     pass
         if executor is not None:
             try:

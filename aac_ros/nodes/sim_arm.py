@@ -63,7 +63,6 @@ read-only: restart the node to change them (:func:`aac_ros.nodes.params.declare`
 from __future__ import annotations
 
 import struct
-import sys
 import threading
 import time
 from typing import Any
@@ -81,7 +80,7 @@ from aac_ros.errors import UserError
 from aac_ros.nodes.common import (Diagnostics, ERROR, OK, PROGRESS_QOS, STATE_PUB_QOS, STATE_QOS,
                                   WARN, declare_model, refuse_second_stack, stamp_key_ns,
                                   steady_clock)
-from aac_ros.nodes.params import (declare, declare_cpu_affinity, declare_realtime_priority,
+from aac_ros.nodes.params import (between, declare, declare_cpu_affinity, declare_realtime_priority,
                                   non_negative, one_of, positive, set_attribute, topic_name)
 from aac_ros.nodes.runtime import quiet_on_shutdown, run_node
 
@@ -118,10 +117,12 @@ class SimArm(Node):
         mismatch = self._declare_mismatch()
         self.lockstep_timeout = declare(self, "lockstep_timeout", 0.2, "lockstep: re-publish "
                                         "the state when its command has not arrived after this "
-                                        "long (wall), s", check=positive)
+                                        "long (wall), s, in [0.001, 3600]",
+                                        check=between(1e-3, 3600.0, "s"))
         max_rate = declare(self, "lockstep_max_rate", 0.0, "lockstep: at most this many ticks "
                            "per wall second (0 = as fast as the loop goes); pacing only, the "
-                           "dynamics are unchanged", check=non_negative,
+                           "dynamics are unchanged; in [0, 1e6]",
+                           check=between(0.0, 1e6, "Hz"),
                            on_change=self._set_max_rate)
         self._set_max_rate(max_rate)
         window = declare(self, "lockstep_recorder_window", 200, "lockstep: step at most this "
@@ -131,10 +132,12 @@ class SimArm(Node):
         self.recorder_timeout = declare(self, "lockstep_recorder_timeout", 5.0, "lockstep: "
                                         "stop waiting for a recorder whose progress has not "
                                         "advanced for this long (wall), s; waiting resumes "
-                                        "when it has caught up", check=positive)
+                                        "when it has caught up; in [0.001, 3600]",
+                                        check=between(1e-3, 3600.0, "s"))
         self.command_timeout = declare(self, "command_timeout", 0.05, "realtime: apply the safe "
-                                       "action after this long without a fresh command, s",
-                                       check=positive, on_change=self._set_command_timeout)
+                                       "action after this long without a fresh command, s, "
+                                       "in [0.001, 60]", check=between(1e-3, 60.0, "s"),
+                                       on_change=self._set_command_timeout)
         self.safe_damping = declare(self, "safe_damping", 10.0, "realtime safe action: "
                                     "damping rate d in tau = g(q) - d*M(q)*v, 1/s",
                                     check=non_negative,
@@ -143,7 +146,8 @@ class SimArm(Node):
                               check=topic_name)
         cmd_topic = declare(self, "command_topic", topics.COMMANDS,
                             "subscribed torques (Float64MultiArray)", check=topic_name)
-        diag_rate = declare(self, "diagnostics_rate", 1.0, "diagnostics rate, Hz", check=positive)
+        diag_rate = declare(self, "diagnostics_rate", 1.0, "diagnostics rate, Hz, in "
+                            "[0.01, 1000]", check=between(0.01, 1000.0, "Hz"))
         self.realtime_priority = declare_realtime_priority(self)
         self.cpu_affinity = declare_cpu_affinity(self)
 
@@ -482,15 +486,14 @@ class SimArm(Node):
             time.sleep(wait * 1e-9)
 
     def close(self) -> None:
-        """Stop the real-time loop thread; print the run's summary line on stderr (called by
-        ``run_node``, also after the context has shut down: no logger)."""
+        """Stop the real-time loop thread (called by ``run_node``)."""
         if self.mode == "realtime":
             self._timer.cancel()
             self._timer.join(1.0)
-        print(self.summary(), file=sys.stderr, flush=True)
 
     def summary(self) -> str:
-        """One line: how far the run got and what the loop had to do about it."""
+        """One line: how far the run got and what the loop had to do about it (``run_node``
+        prints it on stderr at exit)."""
         t = self._t_ns * 1e-9 if self.mode == "lockstep" else self.sim.t
         line = (f"sim_arm: stopped at t = {t:.3f} s ({self.mode}, {self.ticks} steps): "
                 f"{self.republished} states re-published, {self.nonfinite_commands} non-finite "

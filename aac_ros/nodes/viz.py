@@ -50,7 +50,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from aac_ros import topics
 from aac_ros.nodes.common import (GOAL_QOS, LATCHED_QOS, LatestMessage, MARKER_QOS, STATE_QOS,
                                   declare_model, set_stamp_ns, stamp_to_ns, steady_clock)
-from aac_ros.nodes.params import declare, non_negative, positive, topic_name
+from aac_ros.nodes.params import between, declare, non_negative, positive, topic_name
 from aac_ros.nodes.runtime import run_node
 
 NODE_NAME = "viz"
@@ -68,7 +68,8 @@ class Viz(Node):
 
     def __init__(self) -> None:
         super().__init__(self.NODE_NAME)
-        rate = declare(self, "rate", 30.0, "marker rate, Hz (steady clock)", check=positive)
+        rate = declare(self, "rate", 30.0, "marker rate, Hz (steady clock), in [0.01, 1000]",
+                       check=between(0.01, 1000.0, "Hz"))
         self.trail_s = declare(self, "trail_duration", 2.0, "hand trail length, s of state "
                                "stamps", check=non_negative)
         self.width = declare(self, "line_width", 0.006, "width of the plan and trail lines, m",
