@@ -29,8 +29,11 @@ Per joint state (``/joint_states``, stamped t):
    ``layout.data_offset`` = :func:`~aac_ros.nodes.common.stamp_key` of the state's stamp (the
    lockstep handshake of ``sim_arm``; ros2_control ignores it).
 
-Policies (``/aac/policy``, transient local) are parsed and checked in a worker thread (a long
-plan does not stall the 1 kHz loop; :func:`aac_ros.core.safety.check_policy`: joint count,
+Policies (``/aac/policy``, transient local, raw CDR) longer than the byte cap
+(:func:`aac_ros.core.safety.check_policy_size`) are refused in the callback; the others are
+parsed and checked in a worker thread, one waiting at most (a newer one replaces it: a long
+plan does not stall the 1 kHz loop; :func:`~aac_ros.core.safety.check_policy_header` first,
+then :func:`aac_ros.core.safety.check_policy`: joint count,
 ``dt``, ``max_policy_horizon``, gains ≤ ``max_policy_gain``, feed-forward ≤
 ``max_policy_feedforward``, targets inside the limits), and their start is checked against the
 newest trusted stamp (≤ ``max_policy_start_delay`` ahead, not already over). A rejected policy
