@@ -48,6 +48,20 @@ def _string(data: bytes, o: int) -> tuple[str, int]:
     return data[start:start + length - 1].decode("utf-8"), start + length
 
 
+def _skip_string(data: bytes, o: int) -> int:
+    """The offset after the CDR string at ``o`` (aligned to 4), without decoding it."""
+    o = _align(o, 4)
+    (length,) = _U32.unpack_from(data, o)
+    end = o + 4 + length
+    if length == 0 or end > len(data):
+        raise ValueError("bad string")
+    return end
+
+
+#: Most ``layout.dim`` entries a Float64MultiArray may have here (the policy has 3).
+MAX_ARRAY_DIMS = 16
+
+
 def _little_endian_cdr(data: bytes) -> bool:
     return len(data) >= 8 and data[0] == 0 and data[1] == 1
 
@@ -164,9 +178,11 @@ def _float64_array_layout(data: bytes) -> tuple[int, int, int] | None:
         return None
     try:
         (n_dim,) = _U32.unpack_from(data, 4)
+        if n_dim > MAX_ARRAY_DIMS:
+            return None
         o = 8
         for _ in range(n_dim):
-            _, o = _string(data, o)                    # label
+            o = _skip_string(data, o)                  # label
             o = _align(o, 4) + 8                       # size, stride
         offset_at = _align(o, 4)
         count_at = offset_at + 4

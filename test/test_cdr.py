@@ -12,6 +12,46 @@ from aac_ros.cdr import (ClockEncoder, Float64ArrayDecoder, Float64ArrayEncoder,
                          JointStateDecoder, JointStateEncoder, float64_array_values)
 
 
+def _padding_zeroed(raw: bytes, kind: str) -> bytes:
+    """``raw`` with its alignment padding (and trailing bytes) zeroed: rclpy does not clear
+    padding, so its bytes there are whatever the heap held (two serialisations of the same
+    message can differ only there). ``kind``: "multiarray" or "joint_state"."""
+    b = bytearray(raw)
+
+    def pad(o: int, k: int) -> int:
+        end = 4 + (o - 4 + k - 1) // k * k
+        b[o:end] = bytes(end - o)
+        return end
+
+    def u32(o: int) -> int:
+        return int.from_bytes(b[o:o + 4], "little")
+
+    def string(o: int) -> int:
+        o = pad(o, 4)
+        return o + 4 + u32(o)
+
+    def doubles(o: int) -> int:
+        o = pad(o, 4)
+        count, o = u32(o), o + 4
+        return (pad(o, 8) if count else o) + 8 * count
+
+    if kind == "multiarray":
+        o = 8
+        for _ in range(u32(4)):
+            o = pad(string(o), 4) + 8      # label, size, stride
+        o = doubles(pad(o, 4) + 4)         # data_offset, data
+    else:
+        o = string(12)                     # stamp, frame_id
+        o = pad(o, 4)
+        count, o = u32(o), o + 4
+        for _ in range(count):
+            o = string(o)
+        for _ in range(3):                 # position, velocity, effort
+            o = doubles(o)
+    b[o:] = bytes(len(b) - o)
+    return bytes(b)
+
+
 def _joint_state(names, frame="", sec=12, nsec=345_678_901, effort=True, seed=0):
     rng = np.random.default_rng(seed)
     m = JointState()
@@ -83,6 +123,20 @@ def test_float64_array_decoder_equals_rclpy(labels, n):
     assert not dec.decode(serialize_message(m)[:-8])
 
 
+def test_padding_zeroed_keeps_every_value_byte():
+    """The helper above zeroes padding only: the message still decodes to the same values."""
+    m = Float64MultiArray()
+    m.layout.dim = [MultiArrayDimension(label=lab, size=3, stride=3) for lab in ("a", "bcdef")]
+    m.layout.data_offset = 2**32 - 1
+    m.data = [1.5, -2.0, 3.25]
+    back = deserialize_message(_padding_zeroed(serialize_message(m), "multiarray"),
+                               Float64MultiArray)
+    assert back == m
+    js = _joint_state(["x" * 13, "y" * 6, "z"], "fr", seed=3)
+    assert deserialize_message(_padding_zeroed(serialize_message(js), "joint_state"),
+                               JointState) == js
+
+
 @pytest.mark.parametrize("labels", [[], ["step"], ["a", "bcdef", "gh"]])
 @pytest.mark.parametrize("n", [0, 1, 5, 1000])
 def test_float64_array_values_view_what_rclpy_reads(labels, n):
@@ -114,7 +168,8 @@ def test_float64_array_encoder_equals_rclpy(labels, n):
         m.layout.dim = template.layout.dim
         m.layout.data_offset = key
         m.data = values.tolist()
-        assert enc.payload() == serialize_message(m)            # byte for byte
+        assert (_padding_zeroed(enc.payload(), "multiarray")   # byte for byte (but for
+                == _padding_zeroed(serialize_message(m), "multiarray"))  # rclpy's padding)
         back = deserialize_message(enc.payload(), Float64MultiArray)
         assert back.layout.data_offset == key and list(back.data) == values.tolist()
 
@@ -131,7 +186,8 @@ def test_joint_state_encoder_equals_rclpy(names, frame):
         enc.position[:] = m.position
         enc.velocity[:] = m.velocity
         enc.effort[:] = m.effort
-        assert enc.payload() == serialize_message(m)            # byte for byte
+        assert (_padding_zeroed(enc.payload(), "joint_state")  # byte for byte (but for
+                == _padding_zeroed(serialize_message(m), "joint_state"))  # rclpy's padding)
 
 
 def test_clock_encoder_equals_rclpy():

@@ -94,3 +94,20 @@ def test_a_message_beyond_the_byte_cap_is_refused_unparsed(controller):
     assert str(8 * (cap + 1)) in str(rejected)
     time.sleep(0.2)
     assert calls == [] and node._waiting_policy is None
+
+
+def test_a_message_of_layout_beyond_the_byte_cap_is_refused_unread(controller):
+    """The cap applies to the whole message: one made of ``layout.dim`` entries (no values)
+    is refused before its layout is walked."""
+    from std_msgs.msg import MultiArrayDimension
+
+    node = controller
+    cap_bytes = 8 * node.safe.limits.max_policy_values
+    label = "x" * 1000
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=label, size=1, stride=1)
+                      for _ in range(cap_bytes // 1000 + 10)]
+    node._on_policy(serialize_message(msg))
+    [rejected] = node._parsed
+    assert isinstance(rejected, PolicyRejected) and rejected.reason == "size", rejected
+    assert node._waiting_policy is None

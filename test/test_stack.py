@@ -243,6 +243,11 @@ class TestLockstep:
         short = subprocess.run([python, "-m", "aac_ros.cli", "run", "send_goal", "--point",
                                 "1,2"], env=ros_env, capture_output=True, text=True, timeout=60)
         assert short.returncode == 2 and "X,Y,Z" in short.stderr
+        forever = subprocess.run([python, "-m", "aac_ros.cli", "run", "send_goal", "--joints",
+                                  "wrist_deviation", "--positions", "0.05", "--time", "0.5",
+                                  "--timeout", "-1"], env=ros_env, capture_output=True,
+                                 text=True, timeout=60)
+        assert forever.returncode == 2 and "--timeout" in forever.stderr, forever.stderr
 
 
 def test_params_file_with_wrong_type_is_one_line_error(ros_env, python, tmp_path):

@@ -56,6 +56,12 @@ PER_JOINT_COEFFICIENTS = 6
 HEADER_FIXED = 8
 
 
+def _own(view: np.ndarray) -> np.ndarray:
+    """A C-contiguous, aligned, writeable copy (``data`` may be a read-only view of message
+    bytes, at an address that is not a multiple of 8: the compiled tick wants neither)."""
+    return np.array(view, dtype=np.float64, order="C", copy=True)
+
+
 def message_values(n: int, steps: int, per_joint: bool = False) -> int:
     """Length (float64 values) of the flat message of an ``n``-joint, ``steps``-step policy:
     ``H + T·n·C``, with ``H = HEADER_FIXED + n`` and ``C = 6`` (per-joint rows) or
@@ -270,11 +276,9 @@ class Policy:
             w2 = np.zeros((T, n, 3 * n))
             w2[:, np.arange(n)[:, None], per_joint_columns(n)] = body[:, :, 1:4]
         else:
-            w2 = np.ascontiguousarray(body[:, :, 1:3 * n + 1])
-        return cls(int(plan_id), int(sec), int(nsec), float(dt),
-                   np.ascontiguousarray(body[:, :, 0]), w2,
-                   np.ascontiguousarray(body[:, :, expected_C - 2]),
-                   np.ascontiguousarray(body[:, 0, expected_C - 1]),
+            w2 = _own(body[:, :, 1:3 * n + 1])
+        return cls(int(plan_id), int(sec), int(nsec), float(dt), _own(body[:, :, 0]), w2,
+                   _own(body[:, :, expected_C - 2]), _own(body[:, 0, expected_C - 1]),
                    data[HEADER_FIXED:H].copy())
 
 

@@ -132,12 +132,19 @@ class SafetyLimits:
         return message_values(len(self.lower), self.max_policy_steps)
 
 
-def check_policy_size(values: int, limits: SafetyLimits) -> None:
-    """The byte cap: a message of ``values`` float64 values longer than the longest acceptable
-    policy (:attr:`SafetyLimits.max_policy_values`) raises :class:`PolicyRejected` ``size``."""
+#: Bytes a policy message may carry beyond its values (CDR header and ``layout``).
+POLICY_LAYOUT_BYTES = 4096
+
+
+def check_policy_size(values: int, limits: SafetyLimits, message_bytes: int = 0) -> None:
+    """The byte cap: a message longer than the longest acceptable policy
+    (:attr:`SafetyLimits.max_policy_values` float64 values; ``message_bytes``, if given, the
+    whole message, at most :data:`POLICY_LAYOUT_BYTES` more) raises :class:`PolicyRejected`
+    ``size``."""
     cap = limits.max_policy_values
-    if values > cap:
-        raise PolicyRejected("size", f"{8 * values} bytes, more than the {8 * cap} of the "
+    if values > cap or message_bytes > 8 * cap + POLICY_LAYOUT_BYTES:
+        size = max(8 * values, message_bytes)
+        raise PolicyRejected("size", f"{size} bytes, more than the {8 * cap} of the "
                              f"longest acceptable policy (max_policy_horizon "
                              f"{limits.max_policy_horizon:g} s, {len(limits.lower)} joints)")
 
@@ -385,6 +392,9 @@ class SafeController:
                 check_policy_time(policy, self.gate.last_ns, self.limits)
             except PolicyRejected as exc:
                 return self._reject_policy(exc)
+            except Exception as exc:  # noqa: BLE001 - a policy that breaks the check
+                return self._reject_policy(PolicyRejected("malformed",
+                                                          f"{type(exc).__name__}: {exc}"))
         self._seen[key] = None
         while len(self._seen) > self.SEEN_POLICIES:
             self._seen.popitem(last=False)

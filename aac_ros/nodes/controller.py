@@ -149,7 +149,8 @@ class Controller(Node):
                                     "than this times the URDF velocity limit is not trusted",
                                     check=positive),
             max_stamp_gap=declare(self, "max_stamp_gap", 0.5, "largest trusted step between "
-                                  "joint-state stamps, s", check=positive),
+                                  "joint-state stamps, s, in [0.001, 3600]",
+                                  check=between(1e-3, 3600.0, "s")),
             max_repeated_stamps=declare(self, "max_repeated_stamps", 10, "re-published states "
                                         "(same stamp) answered in a row before the stamps "
                                         "count as frozen", check=non_negative),
@@ -157,10 +158,12 @@ class Controller(Node):
                                         "make a restarted or jumped clock the new timeline",
                                         check=at_least_one),
             max_policy_horizon=declare(self, "max_policy_horizon", 60.0, "longest accepted "
-                                       "policy, s", check=positive),
+                                       "policy, s, in [0.001, 3600] (the byte cap follows "
+                                       "from it)", check=between(1e-3, 3600.0, "s")),
             max_policy_start_delay=declare(self, "max_policy_start_delay", 15.0, "latest "
                                            "accepted policy start after the newest state "
-                                           "stamp, s", check=non_negative),
+                                           "stamp, s, in [0, 3600]",
+                                           check=between(0.0, 3600.0, "s")),
             max_policy_gain=declare(self, "max_policy_gain", 1e6, "bound of a policy's "
                                     "feedback gains |w2|", check=positive),
             max_policy_feedforward=declare(self, "max_policy_feedforward", 1e9, "bound of a "
@@ -293,13 +296,15 @@ class Controller(Node):
         second copy of a plan, only for a message this reader does not know)."""
         from aac_ros.core.safety import PolicyRejected, check_policy_size
 
-        values = float64_array_values(raw)
-        try:  # refused unread (the byte cap): no copy, no parse
-            check_policy_size(len(raw) // 8 if values is None else values.size,
-                              self.safe.limits)
-        except PolicyRejected as exc:
-            with self._parsed_lock:
-                self._parsed.append(PolicyRejected(exc.reason, str(exc)))
+        try:  # the byte cap: refused before its layout is read (no copy, no parse)
+            check_policy_size(0, self.safe.limits, len(raw))
+            values = float64_array_values(raw)
+            check_policy_size(0 if values is None else values.size, self.safe.limits)
+        except Exception as exc:  # noqa: BLE001 - a PolicyRejected, or malformed bytes
+            rejected = (PolicyRejected(exc.reason, str(exc)) if isinstance(exc, PolicyRejected)
+                        else PolicyRejected("malformed", f"{type(exc).__name__}: {exc}"))
+            with self._parsed_lock:  # reported at once (before older ones still parsing)
+                self._parsed.append(rejected)
             return
         with self._parsed_lock:
             queued = self._waiting_policy is not None
@@ -346,10 +351,16 @@ class Controller(Node):
         """Hand parsed policies to the safety layer (executor thread); report rejections."""
         if not self._parsed:
             return
+        from aac_ros.core.safety import PolicyRejected
+
         with self._parsed_lock:
             parsed, self._parsed = self._parsed, []
         for policy in parsed:
-            problem = self.safe.offer_policy(policy)
+            try:
+                problem = self.safe.offer_policy(policy)
+            except Exception as exc:  # noqa: BLE001 - a policy must never cost the others
+                problem = self.safe.offer_policy(PolicyRejected(
+                    "malformed", f"{type(exc).__name__}: {exc}"))
             if problem:
                 self._report_policy_rejected(problem)
             elif self.wait_for_plan and not policy.is_cancel:

@@ -185,7 +185,7 @@ class GoalClient:
         at most ``timeout``, up to :data:`MATCH_TIMEOUT` s). The planner's answer means only
         the planner has it: over a lossy link the recorder's copy may still be in
         re-transmission, and it would be lost with this process."""
-        wait = min(timeout, MATCH_TIMEOUT)
+        wait = max(0.0, min(timeout, MATCH_TIMEOUT))  # (rcl: a negative one is forever)
         if not publisher.wait_for_all_acked(RclpyDuration(seconds=wait)):
             print(f"send_goal: warning: {publisher.topic_name}: not every subscription "
                   f"acknowledged the goal within {wait:g} s (a recorder may miss it)",
@@ -224,8 +224,8 @@ class GoalClient:
         self._acks.pop(goal_id, None)
         self._matched_or_warn(self._pub, timeout)
         self._pub.publish(msg)
-        self.wait_until(lambda: goal_id in self._acks, timeout)
-        self._delivered_or_warn(self._pub, timeout)
+        if self.wait_until(lambda: goal_id in self._acks, timeout):
+            self._delivered_or_warn(self._pub, timeout)
         return self._acks.get(goal_id)
 
     def send_point(self, xyz: Sequence[float], start_ns: int = 0, frame_id: str = "",
@@ -244,8 +244,8 @@ class GoalClient:
                          if g.startswith("point-") and g not in seen), None)
 
         self._point_pub.publish(msg)
-        self.wait_until(lambda: new_ack() is not None, timeout)
-        self._delivered_or_warn(self._point_pub, timeout)
+        if self.wait_until(lambda: new_ack() is not None, timeout):
+            self._delivered_or_warn(self._point_pub, timeout)
         return new_ack()
 
 
@@ -367,6 +367,10 @@ def main(args: Sequence[str] | None = None) -> int:
         ns = parser.parse_args(remove_ros_args(argv)[1:])
     except SystemExit as exc:  # argparse: usage error (2) or --help (0)
         return int(exc.code or 0)
+    if not 0 < ns.timeout < 1e6:
+        print(f"send_goal: error: --timeout must be in (0, 1e6) s, got {ns.timeout:g}",
+              file=sys.stderr)
+        return 2
     try:
         specs = _specs_from_args(ns, parser)
     except SystemExit as exc:
