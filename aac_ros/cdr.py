@@ -157,6 +157,8 @@ class JointStateDecoder:
         # rclpy's serialize_message pads the end to a multiple of 4/8; DDS-delivered bytes not
         if not 0 <= len(data) - end < 8 or n_pos != count or n_vel != count:
             return False
+        if len(set(names)) != len(names):  # which of two values of a joint is meant?
+            return False
         try:
             index = [names.index(j) for j in self.joint_names]
         except ValueError:

@@ -99,6 +99,8 @@ def test_joint_state_decoder_follows_a_change_and_refuses_bad_bytes():
     raw = serialize_message(m)
     for bad in (raw[:-9], b"\x00\x00" + raw[2:], raw[:10],
                 serialize_message(_joint_state(["a"])),  # joint b missing
+                serialize_message(_joint_state(["a", "b", "a"])),  # which a is meant?
+                serialize_message(_joint_state(["b", "a", "b"])),
                 serialize_message(JointState(name=["a", "b"], position=[1.0, 2.0],
                                              velocity=[1.0]))):  # lengths differ
         assert not dec.decode(bad)
@@ -198,3 +200,13 @@ def test_clock_encoder_equals_rclpy():
         m = Clock()
         m.clock.sec, m.clock.nanosec = divmod(t_ns, 1_000_000_000)
         assert enc.payload(t_ns) == serialize_message(m)
+
+
+def test_joint_state_view_refuses_a_joint_named_twice():
+    from aac_ros.nodes.common import JointStateView
+
+    view = JointStateView(["b", "a"])
+    good = _joint_state(["a", "b"])
+    assert view.read(good) and view.bad == 0
+    assert not view.read(_joint_state(["a", "b", "a"], seed=2)) and view.bad == 1
+    assert view.read(good)

@@ -158,8 +158,8 @@ def stack(tmp_path_factory):
     # loop: its stamps are the tests' clock
     s = Stack(tmp_path_factory.mktemp("controller_safety"),
               params={"sim_arm": {"lockstep_max_rate": 400.0},
-                      # a 5 s horizon: the byte cap (6.7 MB) is cheap to exceed over DDS
-                      "controller": {"diagnostics_rate": 5.0, "max_policy_horizon": 5.0}},
+                      # a 12 s horizon: the byte cap (16 MB) is cheap to exceed over DDS
+                      "controller": {"diagnostics_rate": 5.0, "max_policy_horizon": 12.0}},
               probe_kw={"commands": True, "policies": True})
     try:
         s.wait_running()
@@ -235,8 +235,8 @@ def test_hostile_policy_is_rejected_and_the_arm_keeps_holding(stack, case):
             body[:, :, 1:3 * n + 1] *= value
         elif key == "nan":
             body[5, 2, 3] = np.nan
-        elif key == "pad":  # the longest acceptable message (5 s of full rows), and one more
-            data = np.concatenate([data, np.zeros(8 + n + 5000 * n * C + 1 - data.size)])
+        elif key == "pad":  # the longest acceptable message (12 s of full rows), and one more
+            data = np.concatenate([data, np.zeros(8 + n + 12000 * n * C + 1 - data.size)])
         elif value == "+3600":
             data[2] += 3600
         else:
@@ -371,19 +371,40 @@ def test_untrusted_state_mid_move_faults_and_the_arm_holds(stack, case):
 
 # ---- delayed pre-emption ------------------------------------------------------------------------
 
-def test_delayed_preemption_holds_the_current_posture_until_its_start(stack):
+@pytest.mark.parametrize("restart_planner", [False, True], ids=["same planner", "restarted"])
+def test_delayed_preemption_holds_the_current_posture_until_its_start(stack, restart_planner):
     """B arrives while A is in flight and starts later: until B's start the arm holds the
-    posture it had when B arrived — not A's target, nor where A started."""
+    posture it had when B arrived — not A's target, nor where A started. Also when B comes
+    from a restarted planner (whose plan ids must not collide with A's: B would be taken as
+    a re-plan of A, and A would go on)."""
     probe, m = stack.probe, stack.model
+
+    def restart():  # A and B are each the first plan of a planner run
+        assert stack.stop("planner") == 0, stack.logs()
+        stack.start("planner")
+        assert probe.wait_planner_ready(180), stack.logs()
+
+    if restart_planner:
+        restart()
     q0 = _held(stack)
     a = max((_target(m, 0.4, sign) for sign in (1.0, -1.0)), key=lambda t: np.abs(t - q0).max())
-    a_start = _move(stack, "pre-delay-A", a, 3.0)
+    tag = "-restart" if restart_planner else ""
+    since = probe.send_goal(m.joint_names, [a], [9.5 if restart_planner else 3.0],
+                            goal_id=f"pre-delay-A{tag}")
+    a_ack = goal_ack(probe, f"pre-delay-A{tag}", timeout=120, since=since)
+    assert a_ack is not None and not is_rejection(a_ack), (a_ack, stack.logs())
+    a_start = int(a_ack.values["start_time_ns"])
     _wait_stamp(stack, a_start + 500 * MS)
-    b_start = a_start + 2500 * MS  # after B's arrival even if the probe lags the sim by 1.5 s
+    if restart_planner:
+        restart()
+    # after B's arrival even if the probe lags the sim by 1.5 s
+    b_start = max(a_start, _stamp_ns(probe)) + 2500 * MS
     b = _target(m, 0.1)
-    since = probe.send_goal(m.joint_names, [b], [0.5], goal_id="pre-delay-B", start_ns=b_start)
-    ack = goal_ack(probe, "pre-delay-B", timeout=120, since=since)
+    since = probe.send_goal(m.joint_names, [b], [0.5], goal_id=f"pre-delay-B{tag}",
+                            start_ns=b_start)
+    ack = goal_ack(probe, f"pre-delay-B{tag}", timeout=120, since=since)
     assert ack is not None and not is_rejection(ack), ack
+    assert ack.values["plan_id"] != a_ack.values["plan_id"]
     with probe.lock:
         probe.js_log = []
     _wait_stamp(stack, b_start + 10 * MS)

@@ -184,6 +184,9 @@ class JointStateView:
         """Copy positions/velocities of ``msg``; False (and ``bad`` += 1) if it is unusable."""
         names = msg.name
         if names != self._names:
+            if len(set(names)) != len(names):  # which of two values of a joint is meant?
+                self.bad += 1
+                return False
             try:
                 self._index[:] = [list(names).index(j) for j in self.joint_names]
             except ValueError:

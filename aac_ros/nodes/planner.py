@@ -136,6 +136,15 @@ from aac_ros.nodes.common import (ClockCheck, DIAG_QOS, Diagnostics, ERROR, GOAL
 from aac_ros.nodes.params import between, declare, non_negative, positive, set_attribute, topic_name
 from aac_ros.nodes.runtime import quiet_on_shutdown, run_node
 
+def first_plan_id(now_ns: int | None = None) -> int:
+    """The first plan id of a planner started now: the wall time in ms times 1000. A run
+    that makes fewer than 1000 plans per millisecond of its life never reaches the first id
+    of a planner started after it; the ids stay below 2^53 (exact in the message's float64)
+    until the year 2255."""
+    now_ns = time.time_ns() if now_ns is None else now_ns
+    return (now_ns // 1_000_000) * 1000 + 1
+
+
 SLOW_SOLVE_S = 0.02  #: a goal solved slower than this whose start passed starts when published
 #: Delay (s, steady clock) of the one-shot goal timer: a goal callback that finds nothing
 #: pending starts it, it answers what is pending then (the goals queued behind that one too).
@@ -152,7 +161,7 @@ class _Pending:
     Attributes
     ----------
     seq
-        Its number among the goals received (``goal-<seq>`` when unnamed; the plan id).
+        Its plan id (:func:`first_plan_id` + the number of goals received before it).
     goal_id
         The id its acknowledgement carries.
     msg
@@ -285,7 +294,10 @@ class Planner(Node):
         self.get_logger().info(f"model: {source} ({self.model.n} joints)")
         n = self.n = self.model.n
         self._state = JointStateView(self.model.joint_names)
-        self.plan_id = 0
+        # Plan ids are unique across planner runs: a controller keeps ids it has dropped or
+        # is re-planning, and a restarted planner must never reuse one of them.
+        self.plan_id = first_plan_id() - 1
+        self.goals_received = 0
         self.accepted = 0
         self.rejected = 0
         self.last_solve_ms = float("nan")
@@ -378,7 +390,9 @@ class Planner(Node):
     def _on_goal(self, msg: JointTrajectory) -> None:
         """Queue a joint goal; :meth:`_answer_goals` answers it (module docstring)."""
         self.plan_id += 1
-        self._queue(_Pending(self.plan_id, msg.header.frame_id or f"goal-{self.plan_id}", msg))
+        self.goals_received += 1
+        self._queue(_Pending(self.plan_id, msg.header.frame_id or f"goal-{self.goals_received}",
+                             msg))
 
     def _on_goal_point(self, msg: PointStamped) -> None:
         """Queue a hand goal (id ``point-<k>``); :meth:`_answer_goals` answers it."""
