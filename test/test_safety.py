@@ -187,6 +187,25 @@ def test_byte_cap_is_the_longest_acceptable_policy(arm, reach):
     assert one_more.to_array("full").size > ctl.limits.max_policy_values
 
 
+def test_policy_that_started_longer_ago_than_the_lateness_is_refused(arm, reach):
+    """A restarted controller finds the latched plan of a move in progress: the arm has not
+    been following it, so it is refused (and the posture held); a plan a little late is
+    entered at its current step."""
+    assert reach.steps * reach.dt > 0.2
+    ctl, _ = make(arm, max_policy_lateness=0.2)
+    q, v = rest(arm)
+    assert ctl.command(10**9, q, v) is not None  # a timeline at t = 1 s, holding
+    late = _mutated(reach, plan_id=lambda i: 21, start_sec=lambda s: 0,
+                    start_nanosec=lambda s: 700_000_000)          # started 0.3 s ago
+    problem = ctl.offer_policy(late)
+    assert problem and "max_policy_lateness" in problem and problem.startswith("start_time")
+    recent = _mutated(reach, plan_id=lambda i: 22, start_sec=lambda s: 0,
+                      start_nanosec=lambda s: 900_000_000)        # 0.1 s ago
+    assert ctl.offer_policy(recent) is None
+    assert ctl.command(10**9 + MS, q, v) is not None
+    assert ctl.tracker.policy is recent and ctl.tracker.mode == "tracking"
+
+
 def test_policy_start_far_ahead_or_over_is_rejected_and_the_plan_stays(arm, reach):
     ctl, _ = make(arm)
     q, v = rest(arm)

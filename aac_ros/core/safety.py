@@ -89,6 +89,9 @@ class SafetyLimits:
         Longest accepted policy (s).
     max_policy_start_delay : float
         Latest accepted policy start after the controller's time (s).
+    max_policy_lateness : float
+        Earliest accepted policy start before the controller's time (s), when the policy is
+        offered (and again when it is taken).
     max_policy_gain, max_policy_feedforward : float
         Bounds of ``|w2|`` and ``|w1|``.
     """
@@ -105,6 +108,7 @@ class SafetyLimits:
     stamp_confirm_ticks: int = 3
     max_policy_horizon: float = 60.0
     max_policy_start_delay: float = 15.0
+    max_policy_lateness: float = 1.0
     max_policy_gain: float = 1e6
     max_policy_feedforward: float = 1e9
 
@@ -214,7 +218,9 @@ def check_policy_time(policy: Policy, now_ns: int, limits: SafetyLimits) -> None
     Raises
     ------
     PolicyRejected
-        Start more than ``max_policy_start_delay`` ahead, or the plan already over.
+        Start more than ``max_policy_start_delay`` ahead, more than ``max_policy_lateness``
+        ago (the arm has not been following it: a restarted controller, a plan delivered
+        late), or the plan already over.
     """
     if policy.is_cancel:
         return
@@ -224,6 +230,11 @@ def check_policy_time(policy: Policy, now_ns: int, limits: SafetyLimits) -> None
                              "controller's time (max_policy_start_delay "
                              f"{limits.max_policy_start_delay:g} s): another clock or a "
                              "restarted one?")
+    if -ahead_ns > int(limits.max_policy_lateness * 1e9):
+        raise PolicyRejected("start_time", f"policy started {-ahead_ns / 1e9:.6g} s before "
+                             "the controller's time (max_policy_lateness "
+                             f"{limits.max_policy_lateness:g} s): the arm has not been "
+                             "following it")
     end_ns = policy.start_ns + int(round(policy.steps * policy.dt * 1e9))
     if end_ns <= now_ns:
         raise PolicyRejected("start_time", f"policy ended {(now_ns - end_ns) / 1e9:.6g} s "

@@ -36,8 +36,9 @@ plan does not stall the 1 kHz loop; :func:`~aac_ros.core.safety.check_policy_hea
 then :func:`aac_ros.core.safety.check_policy`: joint count,
 ``dt``, ``max_policy_horizon``, gains ≤ ``max_policy_gain``, feed-forward ≤
 ``max_policy_feedforward``, targets inside the limits), and their start is checked against the
-newest trusted stamp (≤ ``max_policy_start_delay`` ahead, not already over). A rejected policy
-is reported (ERROR) and never replaces the active one. A cancel (T = 0) drops the plan.
+newest trusted stamp (≤ ``max_policy_start_delay`` ahead, ≤ ``max_policy_lateness`` ago). A
+rejected policy is reported (ERROR) and never replaces the active one. A cancel (T = 0)
+drops the plan.
 
 Watchdog (steady clock): no joint state for ``state_timeout`` → ``/diagnostics``
 ``fault: no joint states``. Per tick the compute time (callback entry to the command ready)
@@ -164,6 +165,11 @@ class Controller(Node):
                                            "accepted policy start after the newest state "
                                            "stamp, s, in [0, 3600]",
                                            check=between(0.0, 3600.0, "s")),
+            max_policy_lateness=declare(self, "max_policy_lateness", 1.0, "earliest accepted "
+                                        "policy start before the newest state stamp, s, in "
+                                        "[0, 3600]: the arm has not been following a plan "
+                                        "that started longer ago (a restarted controller)",
+                                        check=between(0.0, 3600.0, "s")),
             max_policy_gain=declare(self, "max_policy_gain", 1e6, "bound of a policy's "
                                     "feedback gains |w2|", check=positive),
             max_policy_feedforward=declare(self, "max_policy_feedforward", 1e9, "bound of a "
