@@ -152,6 +152,43 @@ def test_frozen_stamps_stop_the_commands_until_time_moves_again(tmp_path):
         s.close()
 
 
+def test_restarted_realtime_controller_holds_instead_of_resuming_the_move(tmp_path):
+    """Real time: the controller is killed mid-move, the sim brakes the arm (safe action); the
+    restarted controller finds the plan of that move latched, started seconds ago: it refuses
+    it (the arm has not been following it) and holds where the arm is."""
+    s = Stack(tmp_path, mode="realtime", nodes=("sim_arm", "controller", "planner"),
+              params={"controller": {"diagnostics_rate": 5.0}},
+              probe_kw={"commands": True, "policies": False})
+    try:
+        s.wait_running(states=500)
+        assert s.probe.wait_planner_ready(180), s.logs()
+        m = model()
+        q0 = current_position(s.probe)
+        target = max((_target(m, 0.5, sign) for sign in (1.0, -1.0)),
+                     key=lambda t: np.abs(t - q0).max())
+        since = s.probe.send_goal(m.joint_names, [target], [6.0], goal_id="rt-restart")
+        ack = goal_ack(s.probe, "rt-restart", timeout=120, since=since)
+        assert ack is not None and not is_rejection(ack), (ack, s.logs())
+        start_ns = int(ack.values["start_time_ns"])
+        assert s.probe.wait_for(lambda: _stamp_ns(s.probe) > start_ns + 1_000_000_000, 60)
+        s["controller"].kill9()
+        time.sleep(1.0)  # the sim's safe action brakes the arm
+        since = time.perf_counter()
+        s.start("controller")
+        st = controller_status(s.probe, lambda x: "bad policy" in x.message, since=since)
+        assert st is not None and "max_policy_lateness" in st.message, s.logs()
+        held = wait_until_still(s.probe, tol=1e-3, timeout=60)
+        assert controller_status(s.probe, lambda x: x.values.get("state") == "holding",
+                                 since=since) is not None, s.logs()
+        time.sleep(2.0)  # past where the plan would have taken it meanwhile
+        q_end = current_position(s.probe)
+        assert np.abs(q_end - held).max() < 5e-3, "the arm moved on without a plan"
+        assert np.abs(q_end - target).max() > 0.1, "it went on to the old target"
+        assert_invariant(s.probe, m)
+    finally:
+        s.close()
+
+
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
     # paced so that the probe (a Python subscriber of states and commands) keeps up with the
