@@ -256,12 +256,25 @@ def refuse_second_stack(node: Node, topic: str, msg_type: type, what: str, *,
         node.get_logger().info(f"{name} has a publisher that sends nothing (a stopped "
                                "process?): starting")
         return
-    who = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}"
-                  for i in node.get_publishers_info_by_topic(name)})
+    who = _publisher_nodes(node, name)
     domain = os.environ.get("ROS_DOMAIN_ID", "0") or "0"
     raise UserError(f"another {what} is running in ROS_DOMAIN_ID={domain} "
                     f"({', '.join(who)} publishes {name}); stop it, use another ROS_DOMAIN_ID, "
                     f"or remap this stack's topics (e.g. -r {name}:=/arm2{name})")
+
+
+def _publisher_nodes(node: Node, topic: str, wait_s: float = 3.0) -> list[str]:
+    """The names of the nodes publishing ``topic``. DDS can discover a publisher before the
+    name of its node (rmw says ``_NODE_NAME_UNKNOWN_``): wait up to ``wait_s`` for it."""
+    end = time.monotonic() + wait_s
+    while True:
+        infos = node.get_publishers_info_by_topic(topic)
+        unknown = any("_UNKNOWN_" in i.node_name for i in infos)
+        if not unknown or time.monotonic() > end:
+            return sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}" if "_UNKNOWN_" not
+                           in i.node_name else "a node whose name is not known yet"
+                           for i in infos})
+        time.sleep(0.1)
 
 
 class Diagnostics:
