@@ -96,11 +96,6 @@ def unit_fraction(v: float) -> str | None:
     return None if 0.0 < v <= 1.0 else "must be in (0, 1]"
 
 
-def watchdog_range(v: float) -> str | None:
-    """Check: a watchdog timeout in [0.01, 3600] s."""
-    return None if 0.01 <= v <= 3600.0 else "must be in [0.01, 3600] s"
-
-
 def at_least_one(v: int) -> str | None:
     """Check: ≥ 1."""
     return None if v >= 1 else "must be >= 1"
@@ -120,7 +115,8 @@ class Controller(Node):
                      "step must equal it)", check=positive)
         self.state_timeout = declare(self, "state_timeout", 0.5, "watchdog: fault when no joint "
                                      "state arrived for this long (wall), s, in [0.01, 3600]",
-                                     check=watchdog_range, on_change=self._set_state_timeout)
+                                     check=between(0.01, 3600.0, "s"),
+                                     on_change=self._set_state_timeout)
         hp = declare(self, "hold_p_angle", 2.0e5, "holding regulator: angle weight",
                      check=positive)
         hi = declare(self, "hold_p_integral", 1.0e6, "holding regulator: integral weight",
