@@ -16,7 +16,7 @@ import pytest
 
 from ros_harness import Stack, current_position, goal_ack, is_rejection, model, wait_until_still
 
-from aac_ros.topics import DIAG_CONTROLLER, JOINT_STATES, POLICY
+from aac_ros.topics import DIAG_CONTROLLER, DIAG_PLANNER, JOINT_STATES, POLICY
 
 MS = 1_000_000
 
@@ -418,8 +418,12 @@ def test_delayed_preemption_holds_the_current_posture_until_its_start(stack, res
 
     def restart():  # A and B are each the first plan of a planner run
         assert stack.stop("planner") == 0, stack.logs()
+        since = time.perf_counter()
         stack.start("planner")
         assert probe.wait_planner_ready(180), stack.logs()
+        # ready to plan: it has a joint state (else a goal is rejected no_state)
+        assert probe.wait_status(lambda st: st.name == DIAG_PLANNER and st.message == "ready",
+                                 180, since) is not None, stack.logs()
 
     if restart_planner:
         restart()
