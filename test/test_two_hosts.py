@@ -421,6 +421,11 @@ def test_planner_on_host_a_arm_on_host_b(hosts: TwoHosts, tmp_path: Path, ros_en
                         and s["values"].get("state") == "holding", TIMEOUT,
                         "the controller holding the plan's target", everyone)
         tx_a = hosts.tx_bytes("A") - tx_a0
+        # the planner's latched messages reached the recorder (a lost fragment of the expected
+        # trajectory waits for the writer's next heartbeat: seconds, on Fast DDS)
+        diag.wait(lambda s: s["name"] == DIAG_RECORDER_BAG
+                  and all(_int(s, f"count {t}") >= 1 for t in (GOAL, POLICY, PLAN)),
+                  TIMEOUT, "the goal, policy and trajectory in the recorder", everyone)
     finally:
         stop_all(procs)           # sim first; the recorder last gets the others' final messages
         time.sleep(0.5)

@@ -112,9 +112,11 @@ def _status_number(st: Status | None, *keys: str) -> float | None:
     for key in keys:
         if key in st.values:
             try:
-                return float(st.values[key])
+                value = float(st.values[key])
             except ValueError:
-                pass
+                continue
+            if math.isfinite(value):   # "nan" = nothing measured yet
+                return value
     return None
 
 
@@ -686,10 +688,12 @@ def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
                     label=f"sim_arm.{tag}")
         _loop_node(procs, loop, {"use_sim_time": False, "realtime_priority": priority,
                                  **ctrl_extra}, f"controller.{tag}")
+        # the loop is closed once the sim has timed an answer (a latency it can report)
         first = _wait_diag(probe, "sim_arm", args.startup_timeout, since=time.perf_counter(),
-                           pred=lambda st: _sim_ticks(st) > 0)
+                           pred=lambda st: _sim_ticks(st) > 0
+                           and _status_number(st, "latency_median_us") is not None)
         if first is None:
-            raise RuntimeError("real-time sim_arm reports no ticks")
+            raise RuntimeError(f"real-time sim_arm reports no answered ticks ({loop})")
         # warm-up: skip the first second of commands
         first = _wait_diag(probe, "sim_arm", 10.0, since=first.wall + 1.0)
         last = _wait_diag(probe, "sim_arm", seconds + 10.0, since=first.wall + seconds)
