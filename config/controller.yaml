@@ -22,7 +22,7 @@
     stamp_confirm_ticks: 3        # states that confirm a restarted / jumped clock
     max_policy_horizon: 60.0      # s
     max_policy_start_delay: 15.0  # s after the newest state stamp
-    max_policy_lateness: 1.0      # s before it: a plan the arm has not been following
+    max_policy_lateness: 1.0      # s before it: a move the arm has not been following
     max_policy_gain: 1000000.0    # bound of |w2|
     max_policy_feedforward: 1000000000.0  # bound of |w1|, rad/s^2
     joint_states_topic: /joint_states

@@ -16,6 +16,7 @@ import pytest
 
 from ros_harness import Stack, current_position, goal_ack, is_rejection, model, wait_until_still
 
+from aac_ros.core.policy import header_values, message_values
 from aac_ros.topics import DIAG_CONTROLLER, DIAG_PLANNER, JOINT_STATES, POLICY
 
 MS = 1_000_000
@@ -152,12 +153,17 @@ def test_frozen_stamps_stop_the_commands_until_time_moves_again(tmp_path):
         s.close()
 
 
-def test_restarted_realtime_controller_holds_instead_of_resuming_the_move(tmp_path):
+@pytest.mark.parametrize("replan_rate", [pytest.param(0.0, id="plan"),
+                                         pytest.param(100.0, id="replans")])
+def test_restarted_realtime_controller_holds_instead_of_resuming_the_move(tmp_path, replan_rate):
     """Real time: the controller is killed mid-move, the sim brakes the arm (safe action); the
-    restarted controller finds the plan of that move latched, started seconds ago: it refuses
-    it (the arm has not been following it) and holds where the arm is."""
+    restarted controller finds the plan of that move latched, started seconds ago — or, with
+    re-planning on, a re-plan of it that starts now but continues a move begun seconds ago:
+    it refuses it (the arm has not been following it), ignores the later re-plans, and holds
+    where the arm is."""
     s = Stack(tmp_path, mode="realtime", nodes=("sim_arm", "controller", "planner"),
-              params={"controller": {"diagnostics_rate": 5.0}},
+              params={"controller": {"diagnostics_rate": 5.0},
+                      "planner": {"replan_rate": replan_rate}},
               probe_kw={"commands": True, "policies": False})
     try:
         s.wait_running(states=500)
@@ -171,12 +177,19 @@ def test_restarted_realtime_controller_holds_instead_of_resuming_the_move(tmp_pa
         assert ack is not None and not is_rejection(ack), (ack, s.logs())
         start_ns = int(ack.values["start_time_ns"])
         assert s.probe.wait_for(lambda: _stamp_ns(s.probe) > start_ns + 1_000_000_000, 60)
-        s["controller"].kill9()
+        if replan_rate:
+            # stopped, not killed: a killed reader stays matched for the DDS lease (20 s on
+            # Fast DDS), and the planner skips re-plans until it has acknowledged the last one
+            assert s.stop("controller") == 0
+        else:
+            s["controller"].kill9()
         time.sleep(1.0)  # the sim's safe action brakes the arm
         since = time.perf_counter()
         s.start("controller")
         st = controller_status(s.probe, lambda x: "bad policy" in x.message, since=since)
         assert st is not None and "max_policy_lateness" in st.message, s.logs()
+        if replan_rate:
+            assert "re-plans a move that began" in st.message, st.message
         held = wait_until_still(s.probe, tol=1e-3, timeout=60)
         assert controller_status(s.probe, lambda x: x.values.get("state") == "holding",
                                  since=since) is not None, s.logs()
@@ -185,6 +198,10 @@ def test_restarted_realtime_controller_holds_instead_of_resuming_the_move(tmp_pa
         assert np.abs(q_end - held).max() < 5e-3, "the arm moved on without a plan"
         assert np.abs(q_end - target).max() > 0.1, "it went on to the old target"
         assert_invariant(s.probe, m)
+        last = s.probe.latest_status("controller")
+        assert last is not None and int(last.values["bad_policies"]) == 1, last.values
+        if replan_rate:  # the planner went on re-planning the move: ignored, not errors
+            assert int(last.values["replans_ignored"]) > 0, last.values
     finally:
         s.close()
 
@@ -252,6 +269,8 @@ HOSTILE = {
     "NaN in the body": ("malformed", {"nan": True}),
     "wrong joint count": ("malformed|joint_count", {5: 6.0}),
     "one value longer than the byte cap": ("size", {"pad": True}),
+    "a re-plan of a move begun 10 s ago": ("start_time", {"first_step": 10_000.0}),
+    "a fractional first step": ("malformed", {"first_step": 0.5}),
 }
 
 
@@ -262,7 +281,7 @@ def test_hostile_policy_is_rejected_and_the_arm_keeps_holding(stack, case):
     expect, edits = HOSTILE[case]
     now = _stamp_ns(probe)
     data = _reach_policy(m, 90_000 + len(peer.policy_pubs), now + 100 * MS)
-    n, H = m.n, 8 + m.n
+    n, H = m.n, header_values(data[0], m.n)
     C = 3 * n + 3
     body = data[H:].reshape(-1, n, C)
     for key, value in edits.items():
@@ -270,10 +289,12 @@ def test_hostile_policy_is_rejected_and_the_arm_keeps_holding(stack, case):
             body[:, :, C - 2] += value
         elif key == "w2":
             body[:, :, 1:3 * n + 1] *= value
+        elif key == "first_step":
+            data[H - 1] = value
         elif key == "nan":
             body[5, 2, 3] = np.nan
         elif key == "pad":  # the longest acceptable message (12 s of full rows), and one more
-            data = np.concatenate([data, np.zeros(8 + n + 12000 * n * C + 1 - data.size)])
+            data = np.concatenate([data, np.zeros(message_values(n, 12000) + 1 - data.size)])
         elif value == "+3600":
             data[2] += 3600
         else:

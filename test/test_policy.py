@@ -28,7 +28,9 @@ def test_policy_array_round_trip_is_exact_and_layout_matches_docs():
     assert (back.plan_id, back.start_sec, back.start_nanosec, back.dt) == (7, 12, 345_000_000, 1e-3)
     n, T = pol.n, pol.steps
     C = 3 * n + 3
-    H = 8 + n
+    H = 8 + n + 1
+    assert arr[0] == 3.0 and arr[8 + n] == 0 and back.first_step == 0  # a new plan: m0 = 0
+    np.testing.assert_array_equal(arr[8:8 + n], pol.final_target)
     # documented addressing: data[H + (k n + j) C + c]
     k, j = 123, 2
     assert arr[H + (k * n + j) * C + 0] == sol.w1[k, j]
@@ -40,13 +42,13 @@ def test_policy_array_round_trip_is_exact_and_layout_matches_docs():
 
 
 def test_per_joint_layout_is_the_same_policy_in_fewer_values():
-    """Version 2 (separable reach): exact round trip, documented addressing, 6 per row."""
+    """Version 4 (separable reach): exact round trip, documented addressing, 6 per row."""
     pr, sol, pol = _plan(n=4, seed=3)
     n, T = pol.n, pol.steps
     assert pol.per_joint  # the reach problem is separable: u_j sees joint j's state only
     arr = pol.to_array()  # auto -> per joint
-    assert arr[0] == 2.0 and arr[7] == 6
-    H, C = 8 + n, 6
+    assert arr[0] == 4.0 and arr[7] == 6
+    H, C = 8 + n + 1, 6
     assert arr.size == H + T * n * C
     assert pol.to_array("full").size == H + T * n * (3 * n + 3)
     k, j = 77, 3
@@ -77,14 +79,16 @@ def test_coupled_policy_keeps_full_rows():
     pol.w2[10, 0, 4] = 1e-12  # joint 0 now depends on joint 1's integral state
     assert not pol.per_joint
     arr = pol.to_array()
-    assert arr[0] == 1.0 and arr[7] == 3 * 3 + 3
+    assert arr[0] == 3.0 and arr[7] == 3 * 3 + 3
     np.testing.assert_array_equal(Policy.from_array(arr).w2, pol.w2)
     with pytest.raises(ValueError, match="couples joints"):
         pol.to_array("per_joint")
 
 
 @pytest.mark.parametrize("mutate, match", [
-    (lambda a: np.where(np.arange(a.size) == 7, 24.0, a), "coefficients"),  # v2 header, v1 C
+    (lambda a: np.where(np.arange(a.size) == 7, 24.0, a), "coefficients"),  # v4 header, v3 C
+    (lambda a: np.where(np.arange(a.size) == 8 + 3, -1.0, a), "first step"),
+    (lambda a: np.where(np.arange(a.size) == 8 + 3, 2.5, a), "first step"),
     (lambda a: a[:5], "too short"),
     (lambda a: np.concatenate([a, [0.0]]), "expected"),
     (lambda a: np.where(np.arange(a.size) == 20, np.nan, a), "NaN"),
@@ -94,6 +98,34 @@ def test_bad_policy_messages_are_rejected(mutate, match):
     _, _, pol = _plan()
     with pytest.raises(ValueError, match=match):
         Policy.from_array(mutate(pol.to_array()))
+
+
+@pytest.mark.parametrize("layout, legacy_version", [("full", 1.0), ("per_joint", 2.0)])
+def test_versions_1_and_2_are_read_as_first_step_0(layout, legacy_version):
+    """A message of the earlier formats (the same rows, no first-step value) gives the same
+    policy, with m0 = 0."""
+    _, _, pol = _plan(n=3, seed=5)
+    pol = pol.tail(40)                              # m0 = 40 here, not representable in v1/v2
+    arr = pol.to_array(layout)
+    n = pol.n
+    legacy = np.delete(arr, 8 + n)                  # drop the first step
+    legacy[0] = legacy_version
+    back = Policy.from_array(legacy)
+    assert back.first_step == 0 and back.origin_ns == back.start_ns == pol.start_ns
+    for name in ("w1", "w2", "xi", "gate", "final_target"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(pol, name))
+
+
+def test_first_step_and_origin_of_tails():
+    """A re-plan from step m carries m0 + m; its origin is the plan's start, in every tail."""
+    _, _, pol = _plan(n=3, seed=6)
+    t1 = pol.tail(100)
+    t2 = Policy.from_array(t1.to_array()).tail(50)
+    assert (t1.first_step, t2.first_step) == (100, 150)
+    assert t2.start_ns == pol.start_ns + 150 * 1_000_000
+    assert pol.origin_ns == t1.origin_ns == t2.origin_ns == pol.start_ns
+    back = Policy.from_array(t2.to_array())
+    assert back.first_step == 150 and back.origin_ns == pol.start_ns
 
 
 def test_tracker_reproduces_expected_trajectory_on_exact_double_integrator():

@@ -97,7 +97,8 @@ def test_tail_array_is_the_tail_policy(layout):
         ref = pol.tail(m)
         assert (tail.plan_id, tail.start_ns, tail.steps) == (7, pol.start_ns + m * MS,
                                                              pol.steps - m)
-        assert tail.start_ns == ref.start_ns
+        assert (tail.start_ns, tail.first_step) == (ref.start_ns, m)
+        assert tail.origin_ns == pol.start_ns           # the move began at the plan's start
         for name in ("w1", "w2", "xi", "gate", "final_target"):
             np.testing.assert_array_equal(getattr(tail, name), getattr(ref, name))
         # the rows of the re-plan's step j are the plan's step m + j at the same time
@@ -120,21 +121,24 @@ def test_tail_of_recognises_exactly_the_tails_of_a_checked_policy(layout):
     for m in (0, 1, 640, pol.steps - 1):
         got = tail_of(tail_array(data, m), data, parsed)
         assert got is not None and got.start_ns == pol.start_ns + m * MS
+        assert got.first_step == m
         ref = pol.tail(m)
         for name in ("w1", "w2", "xi", "gate", "final_target"):
             np.testing.assert_array_equal(getattr(got, name), getattr(ref, name))
     # a chain: the tail of a tail
     d1 = tail_array(data, 100)
     p1 = tail_of(d1, data, parsed)
-    assert tail_of(tail_array(d1, 50), d1, p1).start_ns == pol.start_ns + 150 * MS
+    p2 = tail_of(tail_array(d1, 50), d1, p1)
+    assert (p2.start_ns, p2.first_step) == (pol.start_ns + 150 * MS, 150)
     base = tail_array(data, 10)
-    H = 8 + pol.n
+    H = pol.header_size
     for what, edit in [("one row changed", lambda d: d.__setitem__(H + 5, d[H + 5] + 1e-12)),
                        ("NaN", lambda d: d.__setitem__(-1, np.nan)),
                        ("another plan id", lambda d: d.__setitem__(1, 8.0)),
                        ("start off by 1 ns", lambda d: d.__setitem__(3, d[3] + 1)),
                        ("another final target", lambda d: d.__setitem__(8, d[8] + 1e-9)),
-                       ("a step too many", lambda d: d.__setitem__(6, d[6] + 1))]:
+                       ("a step too many", lambda d: d.__setitem__(6, d[6] + 1)),
+                       ("another first step", lambda d: d.__setitem__(H - 1, d[H - 1] + 1))]:
         d = base.copy()
         edit(d)
         assert tail_of(d, data, parsed) is None, what

@@ -206,6 +206,42 @@ def test_policy_that_started_longer_ago_than_the_lateness_is_refused(arm, reach)
     assert ctl.tracker.policy is recent and ctl.tracker.mode == "tracking"
 
 
+def test_a_replan_of_a_move_begun_long_ago_is_refused_unless_it_continues_the_plan(arm, reach):
+    """With re-planning on, the latched policy is a recent re-plan of a move. A controller that
+    has not been following the move (restarted) refuses it by the move's origin, once: its
+    later re-plans are ignored. A controller following the plan takes re-plans whose origin
+    is any age."""
+    ctl, _ = make(arm, max_policy_lateness=0.2)
+    q, v = rest(arm)
+    t0 = 10**9
+    assert ctl.command(t0, q, v) is not None             # restarted: a timeline at 1 s, holding
+    move = _mutated(reach, plan_id=lambda i: 31, start_nanosec=lambda s: 500_000_000)
+    replan = move.tail(450)                              # starts 0.05 s ago, the move 0.5 s ago
+    assert replan.start_ns == t0 - 50 * MS and replan.origin_ns == move.start_ns
+    problem = ctl.offer_policy(replan)
+    assert problem and problem.startswith("start_time") and "began 0.5 s" in problem, problem
+    rejected = ctl.rejected_policies
+    assert ctl.offer_policy(move.tail(460)) is None      # the next re-plan: ignored, no error
+    assert ctl.rejected_policies == rejected and ctl.ignored_replans == 1
+    assert ctl.command(t0 + MS, q, v) is not None and ctl.tracker.mode == "holding"
+    assert ctl.tracker.policy is None
+
+    # following the plan from its start: its re-plans are taken however long ago it began
+    ctl, _ = make(arm, max_policy_lateness=0.2)
+    assert ctl.command(t0, q, v) is not None
+    move = _mutated(reach, plan_id=lambda i: 32, start_sec=lambda s: 1)   # starts at 1 s
+    assert ctl.offer_policy(move) is None
+    x = (q.copy(), v.copy())
+    for k in range(1, 601):
+        tau = ctl.command(t0 + k * MS, *x)
+        assert tau is not None and ctl.tracker.mode == "tracking"
+    replan = move.tail(600)                              # the move began 0.6 s ago
+    assert ctl.offer_policy(replan) is None
+    tau = ctl.command(t0 + 601 * MS, *x)
+    assert tau is not None and ctl.replans == 1 and ctl.rejected_policies == 0
+    assert ctl.tracker.policy.first_step == 600
+
+
 def test_policy_start_far_ahead_or_over_is_rejected_and_the_plan_stays(arm, reach):
     ctl, _ = make(arm)
     q, v = rest(arm)

@@ -227,7 +227,7 @@ class OffsetFreeReplanner:
         start_ns = base.start_ns + step * self._dt_ns
         tail = Policy(base.plan_id, start_ns // 1_000_000_000, start_ns % 1_000_000_000,
                       base.dt, w1, base.w2[step:], base.xi[step:], base.gate[step:],
-                      base.final_target)
+                      base.final_target, base.first_step + step)
         self.tracker.set_policy(tail)
         self.replans += 1
         self.last_w1 = w1

@@ -2,15 +2,17 @@ r"""Time-indexed affine policy ``u_k = w1_k + w2_k x`` and the per-tick tracker 
 
 Flat message layout (``std_msgs/Float64MultiArray`` on ``/aac/policy``; README "Policy message")::
 
-    data[0:H]   header, H = HEADER_FIXED + n:
-                [0] format version (1 or 2)   [1] plan id
+    data[0:H]   header, H = HEADER_FIXED + n + 1 (versions 3, 4; HEADER_FIXED + n in 1, 2):
+                [0] format version (3 or 4)   [1] plan id
                 [2] start time, whole seconds [3] start time, nanoseconds   (ROS time of step 0)
                 [4] dt (s)                    [5] n (joints)
                 [6] T (steps)                 [7] C, coefficients per row
                 [8 : 8+n] final target ξ_T (rad), held after the plan
+                [8+n] first step m₀: the step of the plan, as first planned, that row 0 is
+                      (0 for a new plan, m for a re-plan from step m; not in versions 1, 2)
     data[H + (k·n + j)·C + c]   row of step k, joint j:
 
-    version 1 (full rows, C = 3n + 3)        version 2 (per-joint rows, C = 6)
+    version 3 (full rows, C = 3n + 3)        version 4 (per-joint rows, C = 6)
     c = 0        w1_k[j]          (rad/s²)   c = 0   w1_k[j]
     c = 1 … 3n   w2_k[j, :]  (state order    c = 1   w2_k[j, j]      (gain on θ_j)
                  [θ, θ̄, θ̇])                 c = 2   w2_k[j, n + j]  (gain on θ̄_j)
@@ -20,10 +22,11 @@ Flat message layout (``std_msgs/Float64MultiArray`` on ``/aac/policy``; README "
     c = 3n + 2   σ_k, task-window gate of    c = 5   σ_k
                  step k (same for every j)
 
-Version 2 is used when every ``u_j`` depends on joint j's own state only (``w2_k[j, i] = 0``
+Version 4 is used when every ``u_j`` depends on joint j's own state only (``w2_k[j, i] = 0``
 off the three per-joint columns — a separable problem such as the paper's reach, whose
 sweep is per joint anyway): the same policy, exactly, in a quarter of the size for 7 joints
-(0.44 MB instead of 1.75 MB for a 1.3 s plan). Coupled problems use version 1.
+(0.44 MB instead of 1.75 MB for a 1.3 s plan). Coupled problems use version 3. Versions 1
+and 2 (the same rows, without the first step: m₀ = 0) are still read.
 
 A message with ``T = 0`` is a **cancel** (:meth:`Policy.cancel`): no rows; the controller drops
 its plan and holds the posture it is in. The planner publishes one when its clock restarts,
@@ -31,11 +34,13 @@ so that a late controller never receives the plan of an earlier run.
 
 A **re-plan** (planner parameter ``replan_rate``; :func:`~aac_ros.core.riccati.replan`) is the
 remaining part of a running plan, re-anchored at a measured state: the same plan id, start =
-the step m it was anchored at (``start + m·dt``), ``T − m`` steps, the rows of steps ``m … T−1``
-(:meth:`Policy.tail`, :func:`tail_array`). :class:`PolicyTracker` takes a policy with the plan
-id of its active plan and a start not before that plan's as a re-plan: the active plan runs on
-until the re-plan's start, then the re-plan takes over with the integral state θ̄ carried
-(θ̄ is a state of the plan, not of the message).
+the step m it was anchored at (``start + m·dt``), ``T − m`` steps, the rows of steps ``m … T−1``,
+first step ``m₀ + m`` (:meth:`Policy.tail`, :func:`tail_array`). The plan's **origin**,
+``start − m₀·dt``, is the same in every re-plan: the time the move began, whatever re-plan of
+it a late reader receives (:attr:`Policy.origin_ns`). :class:`PolicyTracker` takes a policy
+with the plan id of its active plan and a start not before that plan's as a re-plan: the
+active plan runs on until the re-plan's start, then the re-plan takes over with the integral
+state θ̄ carried (θ̄ is a state of the plan, not of the message).
 
 ``layout.data_offset = H`` and ``layout.dim = [("step", T, T·n·C), ("joint", n, n·C),
 ("coefficient", C, C)]`` — the standard row-major MultiArray description of the block after the
@@ -50,10 +55,19 @@ import numpy as np
 
 from aac_ros.core.tick import hold_step, track_step
 
-FORMAT_VERSION = 1.0           #: full rows, C = 3n + 3
-FORMAT_VERSION_PER_JOINT = 2.0  #: per-joint rows, C = 6
+FORMAT_VERSION = 3.0           #: full rows, C = 3n + 3 (written)
+FORMAT_VERSION_PER_JOINT = 4.0  #: per-joint rows, C = 6 (written)
+#: version → (per-joint rows, has the first-step field); versions 1 and 2 are read only
+FORMAT_VERSIONS = {1.0: (False, False), 2.0: (True, False), 3.0: (False, True),
+                   4.0: (True, True)}
 PER_JOINT_COEFFICIENTS = 6
-HEADER_FIXED = 8
+HEADER_FIXED = 8       #: header values before the final target (every version)
+
+
+def header_values(version: float, n: int) -> int:
+    """H, the header length of a message of format ``version`` for ``n`` joints
+    (``layout.data_offset``): ``8 + n``, plus the first step in versions 3 and 4."""
+    return HEADER_FIXED + n + int(FORMAT_VERSIONS.get(float(version), (False, True))[1])
 
 
 def _own(view: np.ndarray) -> np.ndarray:
@@ -64,10 +78,10 @@ def _own(view: np.ndarray) -> np.ndarray:
 
 def message_values(n: int, steps: int, per_joint: bool = False) -> int:
     """Length (float64 values) of the flat message of an ``n``-joint, ``steps``-step policy:
-    ``H + T·n·C``, with ``H = HEADER_FIXED + n`` and ``C = 6`` (per-joint rows) or
-    ``3n + 3`` (full rows)."""
+    ``H + T·n·C`` in the format the planner writes (versions 3, 4): ``H = HEADER_FIXED + n + 1``
+    and ``C = 6`` (per-joint rows) or ``3n + 3`` (full rows)."""
     C = PER_JOINT_COEFFICIENTS if per_joint else 3 * n + 3
-    return HEADER_FIXED + n + steps * n * C
+    return header_values(FORMAT_VERSION, n) + steps * n * C
 
 
 MAX_JOINTS = 1000         #: bounds of the header's counts (a parser limit, not a policy check)
@@ -104,6 +118,9 @@ class Policy:
         σ_k ∈ [0, 1]: the integral state integrates θ − ξ_k only where σ_k > 0.
     final_target : (n,) ndarray
         Held with the steady-state regulator after the last step.
+    first_step : int
+        m₀, the step of the plan as first planned that step 0 here is (0, or the anchor step
+        of a re-plan): the plan began at :attr:`origin_ns` = ``start − m₀·dt``.
     """
 
     plan_id: int
@@ -115,6 +132,7 @@ class Policy:
     xi: np.ndarray
     gate: np.ndarray
     final_target: np.ndarray
+    first_step: int = 0
 
     @property
     def n(self) -> int:
@@ -138,8 +156,9 @@ class Policy:
 
     @property
     def header_size(self) -> int:
-        """H, the number of header values before the per-step rows (``layout.data_offset``)."""
-        return HEADER_FIXED + self.n
+        """H, the number of header values before the per-step rows of :meth:`to_array`
+        (``layout.data_offset``)."""
+        return header_values(FORMAT_VERSION, self.n)
 
     @property
     def start_time(self) -> float:
@@ -149,6 +168,12 @@ class Policy:
     @property
     def start_ns(self) -> int:
         return self.start_sec * 1_000_000_000 + self.start_nanosec
+
+    @property
+    def origin_ns(self) -> int:
+        """ROS time (ns) at which the plan began: ``start − first_step·dt`` (the start of a
+        new plan; for a re-plan, the start of the plan it continues)."""
+        return self.start_ns - int(round(self.first_step * self.dt * 1e9))
 
     @property
     def duration(self) -> float:
@@ -162,8 +187,9 @@ class Policy:
     def tail(self, step: int, plan_id: Optional[int] = None) -> "Policy":
         """The plan from step ``m = step`` on (a re-plan anchored at step m; module docstring).
 
-        Rows ``m … T−1`` (views), start ``start + m·dt`` (``round(m·dt·1e9)`` ns), the same
-        final target and, unless given, the same plan id. ValueError unless ``0 ≤ m < T``.
+        Rows ``m … T−1`` (views), start ``start + m·dt`` (``round(m·dt·1e9)`` ns), first step
+        ``first_step + m``, the same final target and, unless given, the same plan id.
+        ValueError unless ``0 ≤ m < T``.
         """
         T, m = self.steps, int(step)
         if not 0 <= m < T:
@@ -171,7 +197,8 @@ class Policy:
         start_ns = self.start_ns + int(round(m * self.dt * 1e9))
         return Policy(self.plan_id if plan_id is None else int(plan_id),
                       start_ns // 1_000_000_000, start_ns % 1_000_000_000, self.dt,
-                      self.w1[m:], self.w2[m:], self.xi[m:], self.gate[m:], self.final_target)
+                      self.w1[m:], self.w2[m:], self.xi[m:], self.gate[m:], self.final_target,
+                      self.first_step + m)
 
     @classmethod
     def from_solution(cls, solution, xi: np.ndarray, final_target: np.ndarray, plan_id: int,
@@ -210,17 +237,18 @@ class Policy:
     def to_array(self, layout: str = "auto") -> np.ndarray:
         """Flat float64 array in the layout of the module docstring.
 
-        ``layout``: ``"full"`` (version 1), ``"per_joint"`` (version 2; ValueError if the
-        policy couples joints) or ``"auto"`` (version 2 when possible).
+        ``layout``: ``"full"`` (version 3), ``"per_joint"`` (version 4; ValueError if the
+        policy couples joints) or ``"auto"`` (version 4 when possible).
         """
         T, n = self.steps, self.n
         per_joint = self._layout(layout) == "per_joint"
         C = self.coefficients(layout)
-        H = HEADER_FIXED + n
+        H = self.header_size
         out = np.empty(H + T * n * C)
         out[:HEADER_FIXED] = (FORMAT_VERSION_PER_JOINT if per_joint else FORMAT_VERSION,
                               self.plan_id, self.start_sec, self.start_nanosec, self.dt, n, T, C)
-        out[HEADER_FIXED:H] = self.final_target
+        out[HEADER_FIXED:HEADER_FIXED + n] = self.final_target
+        out[H - 1] = self.first_step
         body = out[H:].reshape(T, n, C)
         body[:, :, 0] = self.w1
         if per_joint:
@@ -248,7 +276,7 @@ class Policy:
         if data.ndim != 1 or data.size < HEADER_FIXED:
             raise ValueError(f"policy message too short ({data.size} values)")
         version, plan_id, sec, nsec, dt, n, T, C = data[:HEADER_FIXED]
-        if version not in (FORMAT_VERSION, FORMAT_VERSION_PER_JOINT):
+        if version not in FORMAT_VERSIONS:
             raise ValueError(f"unsupported policy format version {version}")
         if not (_whole(n, 1, MAX_JOINTS) and _whole(T, 0, MAX_STEPS)):
             raise ValueError(f"bad policy dimensions n={n}, T={T}")
@@ -258,19 +286,22 @@ class Policy:
         if not _whole(plan_id, 0, 2**53):
             raise ValueError(f"bad policy plan id {plan_id}")
         n, T = int(n), int(T)
-        per_joint = version == FORMAT_VERSION_PER_JOINT
+        per_joint, has_first_step = FORMAT_VERSIONS[float(version)]
         expected_C = PER_JOINT_COEFFICIENTS if per_joint else 3 * n + 3
         if C != expected_C:
             raise ValueError(f"policy rows have {C} coefficients, expected {expected_C} "
                              f"(format version {version:g})")
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"bad policy step dt={dt}")
-        H = HEADER_FIXED + n
-        if data.size != message_values(n, T, per_joint):
-            raise ValueError(f"policy message has {data.size} values, expected "
-                             f"{message_values(n, T, per_joint)}")
+        H = header_values(version, n)
+        size = H + T * n * expected_C
+        if data.size != size:
+            raise ValueError(f"policy message has {data.size} values, expected {size}")
         if not np.all(np.isfinite(data)):
             raise ValueError("policy message contains NaN or inf")
+        first_step = data[H - 1] if has_first_step else 0.0
+        if not _whole(first_step, 0, MAX_STEPS):
+            raise ValueError(f"bad policy first step {first_step}")
         body = data[H:].reshape(T, n, expected_C)
         if per_joint:
             w2 = np.zeros((T, n, 3 * n))
@@ -279,16 +310,17 @@ class Policy:
             w2 = _own(body[:, :, 1:3 * n + 1])
         return cls(int(plan_id), int(sec), int(nsec), float(dt), _own(body[:, :, 0]), w2,
                    _own(body[:, :, expected_C - 2]), _own(body[:, 0, expected_C - 1]),
-                   data[HEADER_FIXED:H].copy())
+                   data[HEADER_FIXED:HEADER_FIXED + n].copy(), int(first_step))
 
 
 def tail_array(data: np.ndarray, step: int) -> np.ndarray:
     """The flat message of ``Policy.from_array(data).tail(step)``, straight from ``data``.
 
-    The header is copied with the start moved by ``m·dt`` and ``T`` replaced by ``T − m``; the
-    rows of steps ``m … T−1`` are one contiguous block of ``data`` (either layout), copied
-    as is: the re-plan's coefficients are bitwise those of the plan. For the planner's re-plans
-    (no parse, no per-row work: a copy of the remaining rows).
+    The header is copied with the start moved by ``m·dt``, ``T`` replaced by ``T − m`` and the
+    first step by ``m₀ + m`` (versions 3, 4); the rows of steps ``m … T−1`` are one contiguous
+    block of ``data`` (either layout), copied as is: the re-plan's coefficients are bitwise
+    those of the plan. For the planner's re-plans (no parse, no per-row work: a copy of the
+    remaining rows).
 
     Raises
     ------
@@ -299,7 +331,9 @@ def tail_array(data: np.ndarray, step: int) -> np.ndarray:
     if data.ndim != 1 or data.size < HEADER_FIXED:
         raise ValueError(f"policy message too short ({data.size} values)")
     n, T, C = int(data[5]), int(data[6]), int(data[7])
-    H = HEADER_FIXED + n
+    if float(data[0]) not in FORMAT_VERSIONS:
+        raise ValueError(f"unsupported policy format version {data[0]}")
+    H = header_values(data[0], n)
     m = int(step)
     if not 0 <= m < T or data.size != H + T * n * C:
         raise ValueError(f"step {step!r} is not in [0, {T}) or the message is malformed")
@@ -309,6 +343,8 @@ def tail_array(data: np.ndarray, step: int) -> np.ndarray:
     out[:H] = data[:H]
     out[2], out[3] = divmod(start_ns, 1_000_000_000)
     out[6] = T - m
+    if FORMAT_VERSIONS[float(data[0])][1]:
+        out[H - 1] = data[H - 1] + m
     out[H:] = data[H + m * n * C:]
     return out
 
@@ -318,7 +354,8 @@ def tail_of(data: np.ndarray, previous_data: np.ndarray, previous: Policy) -> Op
 
     ``previous`` is the parsed (and checked) policy of the flat message ``previous_data``.
     ``data`` is its tail when its header has the same version, plan id, dt, n, C and final
-    target, a start ``m·dt`` later (``0 ≤ m < T``, in whole steps), ``T − m`` steps, and its
+    target, a start ``m·dt`` later (``0 ≤ m < T``, in whole steps), ``T − m`` steps, a first
+    step ``m₀ + m`` (versions 3, 4), and its
     rows are bitwise those of steps ``m … T−1`` of ``previous_data``. Then the tail (views of
     ``previous``'s arrays) is returned without parsing: every structural check of a policy
     (bounds of gains, feed-forward, gate, targets; horizon) holds for a subset of checked rows.
@@ -327,18 +364,24 @@ def tail_of(data: np.ndarray, previous_data: np.ndarray, previous: Policy) -> Op
     data = np.asarray(data, dtype=float)
     prev = np.asarray(previous_data, dtype=float)
     n, T = previous.n, previous.steps
-    H = HEADER_FIXED + n
-    if data.ndim != 1 or data.size < H or prev.size < H or T == 0:
+    if data.ndim != 1 or prev.size < HEADER_FIXED or float(prev[0]) not in FORMAT_VERSIONS \
+            or T == 0:
+        return None
+    H = header_values(prev[0], n)
+    if data.size < H or prev.size < H:
         return None
     C = int(prev[7])
     if not (np.array_equal(data[[0, 1, 4, 5, 7]], prev[[0, 1, 4, 5, 7]])
-            and np.array_equal(data[HEADER_FIXED:H], prev[HEADER_FIXED:H])
+            and np.array_equal(data[HEADER_FIXED:HEADER_FIXED + n],
+                               prev[HEADER_FIXED:HEADER_FIXED + n])
             and _whole(data[2], -2**31, 2**31 - 1) and _whole(data[3], 0, 999_999_999)
             and _whole(data[6], 1, T)):
         return None
     start_ns = int(data[2]) * 1_000_000_000 + int(data[3])
     m = T - int(data[6])
+    has_first_step = FORMAT_VERSIONS[float(prev[0])][1]
     if (start_ns != previous.start_ns + int(round(m * previous.dt * 1e9))
+            or (has_first_step and data[H - 1] != prev[H - 1] + m)
             or data.size != H + (T - m) * n * C
             or not np.array_equal(data[H:], prev[H + m * n * C:])):
         return None

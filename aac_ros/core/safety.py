@@ -16,7 +16,9 @@ What it trusts, and what it does otherwise (README "Safety"):
 * **A policy** is used when it passes :func:`check_policy` (joint count, ``dt`` equal to the
   controller's, horizon, every gain and feed-forward finite and bounded, every target inside
   the URDF limits) and :func:`check_policy_time` (its start at most ``max_policy_start_delay``
-  after the controller's time, the newest trusted stamp; not already over). A rejected
+  after the controller's time, the newest trusted stamp; the plan begun at most
+  ``max_policy_lateness`` before it, unless it continues the active plan; not already over).
+  A plan rejected as begun too long ago is void: its later re-plans are ignored. A rejected
   policy never replaces the active one. A **re-plan** (the plan id of a plan taken before;
   :mod:`aac_ros.core.policy`) is handed to the tracker, which swaps it in at its start; a
   re-plan of a plan that is over, or that a fault dropped, is not taken and not an error
@@ -54,11 +56,13 @@ _STATE_REASONS = {tick.STATE_NOT_FINITE: (STATE_NOT_FINITE, "non-finite position
 
 
 class PolicyRejected(ValueError):
-    """A policy that fails validation; ``reason`` is a short code, the text says why."""
+    """A policy that fails validation; ``reason`` is a short code, the text says why;
+    ``not_followed``: the plan began too long ago for the arm to have been following it."""
 
-    def __init__(self, reason: str, text: str) -> None:
+    def __init__(self, reason: str, text: str, not_followed: bool = False) -> None:
         super().__init__(text)
         self.reason = reason
+        self.not_followed = not_followed
 
 
 @dataclass(frozen=True)
@@ -212,15 +216,20 @@ def check_policy(policy: Policy, limits: SafetyLimits) -> None:
                                  f"its limits [{limits.lower[j]:g}, {limits.upper[j]:g}] rad")
 
 
-def check_policy_time(policy: Policy, now_ns: int, limits: SafetyLimits) -> None:
+def check_policy_time(policy: Policy, now_ns: int, limits: SafetyLimits,
+                      continues: bool = False) -> None:
     """Temporal validation against the controller's time ``now_ns`` (newest trusted stamp).
+
+    The lateness is that of the plan's origin (:attr:`Policy.origin_ns`: for a re-plan, when
+    the move began), unless ``continues`` (a re-plan of the plan the controller has been
+    following): then that of the policy's own start.
 
     Raises
     ------
     PolicyRejected
-        Start more than ``max_policy_start_delay`` ahead, more than ``max_policy_lateness``
-        ago (the arm has not been following it: a restarted controller, a plan delivered
-        late), or the plan already over.
+        Start more than ``max_policy_start_delay`` ahead, begun more than
+        ``max_policy_lateness`` ago (the arm has not been following it: a restarted
+        controller, a plan delivered late), or the plan already over.
     """
     if policy.is_cancel:
         return
@@ -230,11 +239,13 @@ def check_policy_time(policy: Policy, now_ns: int, limits: SafetyLimits) -> None
                              "controller's time (max_policy_start_delay "
                              f"{limits.max_policy_start_delay:g} s): another clock or a "
                              "restarted one?")
-    if -ahead_ns > int(limits.max_policy_lateness * 1e9):
-        raise PolicyRejected("start_time", f"policy started {-ahead_ns / 1e9:.6g} s before "
-                             "the controller's time (max_policy_lateness "
+    begun_ns = policy.start_ns if continues else policy.origin_ns
+    if now_ns - begun_ns > int(limits.max_policy_lateness * 1e9):
+        what = "started" if begun_ns == policy.start_ns else "re-plans a move that began"
+        raise PolicyRejected("start_time", f"policy {what} {(now_ns - begun_ns) / 1e9:.6g} s "
+                             "before the controller's time (max_policy_lateness "
                              f"{limits.max_policy_lateness:g} s): the arm has not been "
-                             "following it")
+                             "following it", not_followed=True)
     end_ns = policy.start_ns + int(round(policy.steps * policy.dt * 1e9))
     if end_ns <= now_ns:
         raise PolicyRejected("start_time", f"policy ended {(now_ns - end_ns) / 1e9:.6g} s "
@@ -400,9 +411,10 @@ class SafeController:
             return None
         if self.gate.last_ns >= 0:  # a timeline: check the time now, so that a policy
             try:                     # that fails it never displaces a good one waiting
-                check_policy_time(policy, self.gate.last_ns, self.limits)
+                check_policy_time(policy, self.gate.last_ns, self.limits,
+                                  continues=policy.plan_id == self._lineage)
             except PolicyRejected as exc:
-                return self._reject_policy(exc)
+                return self._reject_late(policy, exc)
             except Exception as exc:  # noqa: BLE001 - a policy that breaks the check
                 return self._reject_policy(PolicyRejected("malformed",
                                                           f"{type(exc).__name__}: {exc}"))
@@ -423,6 +435,16 @@ class SafeController:
         self.last_policy_error = f"{exc.reason}: {exc}"
         return self.last_policy_error
 
+    def _reject_late(self, policy: Policy, exc: PolicyRejected) -> str:
+        """Reject a policy that failed its time check. One begun too long ago is a move the arm
+        has not been following: its plan id becomes void, so that its later re-plans are
+        ignored (not one rejection per re-plan)."""
+        if exc.not_followed:
+            self._void[policy.plan_id] = None
+            while len(self._void) > self.SEEN_POLICIES:
+                self._void.popitem(last=False)
+        return self._reject_policy(exc)
+
     def _ignored_replan(self, policy: Policy) -> bool:
         """Whether ``policy`` is a re-plan not to take: of a plan a fault dropped, or over."""
         if policy.is_cancel:
@@ -440,9 +462,10 @@ class SafeController:
         if self._ignored_replan(policy):
             return None
         try:
-            check_policy_time(policy, self.gate.last_ns, self.limits)
+            check_policy_time(policy, self.gate.last_ns, self.limits,
+                              continues=policy.plan_id == self._lineage)
         except PolicyRejected as exc:
-            return self._reject_policy(exc)
+            return self._reject_late(policy, exc)
         except Exception as exc:  # noqa: BLE001 - a policy that breaks the check is rejected
             return self._reject_policy(PolicyRejected("malformed", f"{type(exc).__name__}: {exc}"))
         self.activated_replan = self.tracker.set_policy(policy)

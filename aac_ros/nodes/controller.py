@@ -36,7 +36,8 @@ plan does not stall the 1 kHz loop; :func:`~aac_ros.core.safety.check_policy_hea
 then :func:`aac_ros.core.safety.check_policy`: joint count,
 ``dt``, ``max_policy_horizon``, gains ≤ ``max_policy_gain``, feed-forward ≤
 ``max_policy_feedforward``, targets inside the limits), and their start is checked against the
-newest trusted stamp (≤ ``max_policy_start_delay`` ahead, ≤ ``max_policy_lateness`` ago). A
+newest trusted stamp (≤ ``max_policy_start_delay`` ahead; the move begun ≤ ``max_policy_lateness``
+ago, re-plans by their origin unless they continue the followed plan). A
 rejected policy is reported (ERROR) and never replaces the active one. A cancel (T = 0)
 drops the plan.
 
@@ -161,10 +162,12 @@ class Controller(Node):
                                            "accepted policy start after the newest state "
                                            "stamp, s, in [0, 3600]",
                                            check=between(0.0, 3600.0, "s")),
-            max_policy_lateness=declare(self, "max_policy_lateness", 1.0, "earliest accepted "
-                                        "policy start before the newest state stamp, s, in "
-                                        "[0, 3600]: the arm has not been following a plan "
-                                        "that started longer ago (a restarted controller)",
+            max_policy_lateness=declare(self, "max_policy_lateness", 1.0, "longest a plan "
+                                        "may have run before the newest state stamp (its "
+                                        "origin, for a re-plan), s, in [0, 3600]: the arm has "
+                                        "not been following a move that began longer ago (a "
+                                        "restarted controller); a re-plan of the plan being "
+                                        "followed is exempt",
                                         check=between(0.0, 3600.0, "s")),
             max_policy_gain=declare(self, "max_policy_gain", 1e6, "bound of a policy's "
                                     "feedback gains |w2|", check=positive),

@@ -578,11 +578,11 @@ class Planner(Node):
     @staticmethod
     def _array_message(data: np.ndarray) -> Float64MultiArray:
         """The ``/aac/policy`` message of a flat policy array (its header gives the layout)."""
-        from aac_ros.core.policy import HEADER_FIXED, Policy
+        from aac_ros.core.policy import Policy, header_values
 
         n, steps, C = int(data[5]), int(data[6]), int(data[7])
         msg = Float64MultiArray()
-        msg.layout.data_offset = HEADER_FIXED + n
+        msg.layout.data_offset = header_values(data[0], n)
         msg.layout.dim = [MultiArrayDimension(label=lab, size=size, stride=stride)
                           for lab, size, stride in Policy.layout_dims(n, steps, C)]
         buf = array.array("d")
