@@ -145,6 +145,10 @@ def test_tail_of_recognises_exactly_the_tails_of_a_checked_policy(layout):
     assert tail_of(base[:-1], data, parsed) is None
     other = pol.to_array("full" if layout == "per_joint" else "per_joint")
     assert tail_of(tail_array(other, 10), data, parsed) is None   # another layout: parse it
+    legacy = np.delete(data, H - 1)                               # versions 1, 2: no m0
+    legacy[0] -= 2.0
+    assert Policy.from_array(tail_array(legacy, 10)).first_step == 0
+    assert tail_of(tail_array(legacy, 10), legacy, Policy.from_array(legacy)) is None
 
 
 # ---- (1) no disturbance: the re-plan from the predicted state gives the original commands ----

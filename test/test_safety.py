@@ -241,6 +241,13 @@ def test_a_replan_of_a_move_begun_long_ago_is_refused_unless_it_continues_the_pl
     assert tau is not None and ctl.replans == 1 and ctl.rejected_policies == 0
     assert ctl.tracker.policy.first_step == 600
 
+    # a re-plan of the followed plan that arrives late is refused alone: the next one is taken
+    problem = ctl.offer_policy(move.tail(350))          # started 0.25 s ago
+    assert problem and "max_policy_lateness" in problem and "started 0.25" in problem, problem
+    assert ctl.offer_policy(move.tail(602)) is None
+    assert ctl.command(t0 + 602 * MS, *x) is not None
+    assert ctl.replans == 2 and ctl.ignored_replans == 0 and ctl.tracker.policy.first_step == 602
+
 
 def test_policy_start_far_ahead_or_over_is_rejected_and_the_plan_stays(arm, reach):
     ctl, _ = make(arm)

@@ -317,7 +317,8 @@ def tail_array(data: np.ndarray, step: int) -> np.ndarray:
     """The flat message of ``Policy.from_array(data).tail(step)``, straight from ``data``.
 
     The header is copied with the start moved by ``m·dt``, ``T`` replaced by ``T − m`` and the
-    first step by ``m₀ + m`` (versions 3, 4); the rows of steps ``m … T−1`` are one contiguous
+    first step by ``m₀ + m`` (versions 3, 4; versions 1 and 2 carry none, so there the tail's
+    m₀ reads as 0); the rows of steps ``m … T−1`` are one contiguous
     block of ``data`` (either layout), copied as is: the re-plan's coefficients are bitwise
     those of the plan. For the planner's re-plans (no parse, no per-row work: a copy of the
     remaining rows).
@@ -355,17 +356,17 @@ def tail_of(data: np.ndarray, previous_data: np.ndarray, previous: Policy) -> Op
     ``previous`` is the parsed (and checked) policy of the flat message ``previous_data``.
     ``data`` is its tail when its header has the same version, plan id, dt, n, C and final
     target, a start ``m·dt`` later (``0 ≤ m < T``, in whole steps), ``T − m`` steps, a first
-    step ``m₀ + m`` (versions 3, 4), and its
-    rows are bitwise those of steps ``m … T−1`` of ``previous_data``. Then the tail (views of
-    ``previous``'s arrays) is returned without parsing: every structural check of a policy
-    (bounds of gains, feed-forward, gate, targets; horizon) holds for a subset of checked rows.
-    Anything else (NaN, another layout, other rows) returns None: parse it in full.
+    step ``m₀ + m``, and its rows are bitwise those of steps ``m … T−1`` of
+    ``previous_data``. Then the tail (views of ``previous``'s arrays) is returned without
+    parsing: every structural check of a policy (bounds of gains, feed-forward, gate, targets;
+    horizon) holds for a subset of checked rows. Anything else (NaN, another layout, other
+    rows, versions 1 and 2, which carry no first step) returns None: parse it in full.
     """
     data = np.asarray(data, dtype=float)
     prev = np.asarray(previous_data, dtype=float)
     n, T = previous.n, previous.steps
-    if data.ndim != 1 or prev.size < HEADER_FIXED or float(prev[0]) not in FORMAT_VERSIONS \
-            or T == 0:
+    if data.ndim != 1 or prev.size < HEADER_FIXED or T == 0 \
+            or not FORMAT_VERSIONS.get(float(prev[0]), (False, False))[1]:
         return None
     H = header_values(prev[0], n)
     if data.size < H or prev.size < H:
@@ -379,9 +380,8 @@ def tail_of(data: np.ndarray, previous_data: np.ndarray, previous: Policy) -> Op
         return None
     start_ns = int(data[2]) * 1_000_000_000 + int(data[3])
     m = T - int(data[6])
-    has_first_step = FORMAT_VERSIONS[float(prev[0])][1]
     if (start_ns != previous.start_ns + int(round(m * previous.dt * 1e9))
-            or (has_first_step and data[H - 1] != prev[H - 1] + m)
+            or data[H - 1] != prev[H - 1] + m
             or data.size != H + (T - m) * n * C
             or not np.array_equal(data[H:], prev[H + m * n * C:])):
         return None

@@ -21,8 +21,9 @@ What it trusts, and what it does otherwise (README "Safety"):
   A plan rejected as begun too long ago is void: its later re-plans are ignored. A rejected
   policy never replaces the active one. A **re-plan** (the plan id of a plan taken before;
   :mod:`aac_ros.core.policy`) is handed to the tracker, which swaps it in at its start; a
-  re-plan of a plan that is over, or that a fault dropped, is not taken and not an error
-  (counted in :attr:`SafeController.ignored_replans`): a fault ends the move.
+  re-plan of a plan that is over, that a fault dropped, or that was refused as not followed
+  is not taken and not an error (counted in :attr:`SafeController.ignored_replans`): a fault
+  ends the move.
 
 **Fault** — an untrusted state, a clock restart or leap, a non-finite torque, an exception:
 the active plan is dropped, the sample gets no command, :attr:`SafeController.fault` holds
@@ -245,7 +246,7 @@ def check_policy_time(policy: Policy, now_ns: int, limits: SafetyLimits,
         raise PolicyRejected("start_time", f"policy {what} {(now_ns - begun_ns) / 1e9:.6g} s "
                              "before the controller's time (max_policy_lateness "
                              f"{limits.max_policy_lateness:g} s): the arm has not been "
-                             "following it", not_followed=True)
+                             "following it", not_followed=not continues)
     end_ns = policy.start_ns + int(round(policy.steps * policy.dt * 1e9))
     if end_ns <= now_ns:
         raise PolicyRejected("start_time", f"policy ended {(now_ns - end_ns) / 1e9:.6g} s "
@@ -377,7 +378,7 @@ class SafeController:
         self._lineage = -1   # plan id of the newest plan taken (its re-plans keep the id)
         self._void: OrderedDict[int, None] = OrderedDict()  # plan ids a fault dropped
         self.replans = 0          # re-plans taken (swapped in at their start by the tracker)
-        self.ignored_replans = 0  # re-plans of a plan that is over or was dropped by a fault
+        self.ignored_replans = 0  # re-plans of a plan over, dropped by a fault, not followed
 
     # ---- policies ---------------------------------------------------------------------------
     def parse_policy(self, data) -> Policy:

@@ -51,12 +51,12 @@ Re-plans (planner ``replan_rate``; :mod:`aac_ros.core.policy`): a policy with th
 plan's id and a later start is swapped in at its start, θ̄ carried (not logged, unlike a new
 plan). At each swap the torque the replaced plan would have sent for the same state is
 computed too (a second :class:`~aac_ros.core.model.TorqueMap`); diagnostics:
-``replans_taken`` (swaps), ``replans_received``, ``replans_ignored`` (of a plan that is over
-or that a fault dropped), ``replans_within_10ms`` (swaps at most 10 ms of ROS time after the
-state the re-plan was anchored at), ``replan_delay_median_ms`` / ``_p99_ms`` (that delay),
-``replan_accel_jump_max`` (rad/s²) and ``replan_torque_jump_max_nm`` (the largest
-``max_j |τ_j − τ_replaced_j|`` at a swap; 0 for the planner's re-plans, which are the
-plan's own rows).
+``replans_taken`` (swaps), ``replans_received``, ``replans_ignored`` (of a plan that is over,
+that a fault dropped, or refused as not followed), ``replans_within_10ms`` (swaps at most
+10 ms of ROS time after the state the re-plan was anchored at), ``replan_delay_median_ms`` /
+``_p99_ms`` (that delay), ``replan_accel_jump_max`` (rad/s²) and
+``replan_torque_jump_max_nm`` (the largest ``max_j |τ_j − τ_replaced_j|`` at a swap; 0 for
+the planner's re-plans, which are the plan's own rows).
 
 With ``wait_for_plan`` the controller sends nothing until its first plan is taken (states
 before it are counted as ``waiting_states``), as a ros2_control forward controller sends nothing
@@ -167,7 +167,7 @@ class Controller(Node):
                                         "origin, for a re-plan), s, in [0, 3600]: the arm has "
                                         "not been following a move that began longer ago (a "
                                         "restarted controller); a re-plan of the plan being "
-                                        "followed is exempt",
+                                        "followed is checked by its own start",
                                         check=between(0.0, 3600.0, "s")),
             max_policy_gain=declare(self, "max_policy_gain", 1e6, "bound of a policy's "
                                     "feedback gains |w2|", check=positive),
