@@ -92,6 +92,19 @@ def controller_status(probe, pred, timeout=120.0, since=0.0):
     return probe.wait_status(lambda s: s.name == DIAG_CONTROLLER and pred(s), timeout, since)
 
 
+def bad_policies(probe) -> int:
+    """The controller's ``bad_policies`` count in its newest status (0 before any)."""
+    st = probe.latest_status(DIAG_CONTROLLER)
+    return int(st.values.get("bad_policies", 0)) if st is not None else 0
+
+
+def rejection(probe, since, before: int, timeout=120.0):
+    """The first "bad policy" status after ``since`` that counts more rejections than
+    ``before`` (a status repeating an earlier rejection does not count)."""
+    return controller_status(probe, lambda s: "bad policy" in s.message
+                             and int(s.values.get("bad_policies", -1)) > before, timeout, since)
+
+
 def assert_invariant(probe, m, scale: float = 1.0) -> None:
     with probe.lock:
         peak = None if probe.cmd_abs_max is None else probe.cmd_abs_max.copy()
@@ -186,7 +199,7 @@ def test_restarted_realtime_controller_holds_instead_of_resuming_the_move(tmp_pa
         time.sleep(1.0)  # the sim's safe action brakes the arm
         since = time.perf_counter()
         s.start("controller")
-        st = controller_status(s.probe, lambda x: "bad policy" in x.message, since=since)
+        st = rejection(s.probe, since, 0)  # the restarted controller's first
         assert st is not None and "max_policy_lateness" in st.message, s.logs()
         if replan_rate:
             assert "re-plans a move that began" in st.message, st.message
@@ -299,11 +312,11 @@ def test_hostile_policy_is_rejected_and_the_arm_keeps_holding(stack, case):
             data[2] += 3600
         else:
             data[key] = value
-    since = time.perf_counter()
+    before, since = bad_policies(probe), time.perf_counter()
     peer.policy(data)
-    st = controller_status(probe, lambda s: "bad policy" in s.message, since=since)
+    st = rejection(probe, since, before)
     assert st is not None and st.level == 2, stack.logs()
-    assert any(code in st.values.get("reason", "") for code in expect.split("|")), st
+    assert any(f"bad policy: {code}:" in st.message for code in expect.split("|")), st
     stack.wait_sim(0.5, timeout=180)
     assert stack.alive("controller"), stack.logs()
     q_after = current_position(probe)
@@ -330,10 +343,21 @@ def test_small_policy_claiming_a_huge_body_is_refused_without_the_memory(stack):
     data[:8] = (2.0, 91_000, 0, 0, 1e-3, n, steps, 6)
     for k in range(3):
         data[1] = 91_000 + k
-        since = time.perf_counter()
+        before, since = bad_policies(probe), time.perf_counter()
         peer.policy(data)
-        st = controller_status(probe, lambda s: "bad policy" in s.message, since=since)
-        assert st is not None and "joint_count" in st.values.get("reason", ""), stack.logs()
+        st = rejection(probe, since, before)
+        assert st is not None and "bad policy: joint_count:" in st.message, stack.logs()
+    # the periodic status repeats the rejection for a while (a monitor that subscribed late
+    # sees it), then says holding at OK again: nothing is wrong with the arm
+    periodic = controller_status(probe, lambda s: "ticks" in s.values and s.level == 2
+                                 and s.message.startswith("bad policy: joint_count:"),
+                                 timeout=30, since=since)
+    assert periodic is not None, stack.logs()
+    calm = controller_status(probe, lambda s: "ticks" in s.values and s.level == 0
+                             and s.values.get("state") == "holding", timeout=60,
+                             since=periodic.wall)
+    assert calm is not None, stack.logs()
+    assert calm.wall - st.wall > 2.0, (calm.wall - st.wall)  # the 3 s of the controller
     assert stack.alive("controller"), stack.logs()
     assert _peak_rss_mb(pid) - peak0 < 100, (peak0, _peak_rss_mb(pid))  # one would be 480 MB
     assert np.abs(current_position(probe) - q_before).max() < 1e-3
@@ -350,7 +374,7 @@ def test_restarted_controller_survives_a_latched_hostile_policy(stack):
     stack.stop("controller")
     since = time.perf_counter()
     stack.start("controller")
-    st = controller_status(probe, lambda s: "bad policy" in s.message, since=since)
+    st = rejection(probe, since, 0)  # the restarted controller's first
     assert st is not None, stack.logs()
     cmds = probe.cmd_count
     stack.wait_sim(0.5, timeout=180)

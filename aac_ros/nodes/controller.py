@@ -90,6 +90,9 @@ from aac_ros.nodes.runtime import quiet_on_shutdown, run_node
 
 RING = 4096  # compute-time samples kept for the statistics
 FAULT_REPORT_PERIOD_NS = 200_000_000  # at most this often an immediate fault report (steady)
+#: After a rejected policy the periodic status stays ERROR "bad policy: ..." this long (steady
+#: clock; a subscriber that missed the immediate report still sees it), unless one is taken.
+REJECTION_REPORT_NS = 3_000_000_000
 
 
 def unit_fraction(v: float) -> str | None:
@@ -221,6 +224,8 @@ class Controller(Node):
         self.tracker = PolicyTracker(n, K, dt=dt, hold_integral_limit=hlim)
         self.torque = TorqueMap(self.model, limits.effort, midstep_dt=dt if midstep else 0.0)
         self.safe = SafeController(self.tracker, self.torque, limits, on_fault=self._on_fault)
+        self._rejected_at_ns: int | None = None   # steady time of the last rejected policy
+        self._policies_at_rejection = 0           # policies taken by then
         # re-plan swaps: the replaced plan's torque at the same state, delays (ROS time)
         self._jump_torque = TorqueMap(self.model, limits.effort, midstep_dt=dt if midstep else 0.0)
         self._swap_delay_ns = np.zeros(RING, dtype=np.int64)
@@ -373,6 +378,8 @@ class Controller(Node):
                 self.get_logger().info(f"plan {policy.plan_id} taken: commanding from now on")
 
     def _report_policy_rejected(self, problem: str) -> None:
+        self._rejected_at_ns = time.monotonic_ns()
+        self._policies_at_rejection = self.safe.policies
         self.get_logger().error(f"rejected policy: {problem}")
         self._sim_time.update()
         self.diag.publish(ERROR, f"bad policy: {problem}",
@@ -520,6 +527,19 @@ class Controller(Node):
         self._parser.shutdown(wait=False, cancel_futures=True)
         self._sim_time.destroy()
 
+    def _rejection_recent(self, safe) -> bool:
+        """Whether a policy was rejected in the last ``REJECTION_REPORT_NS`` and none taken
+        since."""
+        if self._rejected_at_ns is None:
+            return False
+        if safe.policies > self._policies_at_rejection:
+            self._rejected_at_ns = None  # a policy was taken after it
+            return False
+        if time.monotonic_ns() - self._rejected_at_ns >= REJECTION_REPORT_NS:
+            self._rejected_at_ns = None
+            return False
+        return True
+
     def _publish_diagnostics(self) -> None:
         self._sim_time.update()
         med, p99 = self.compute_stats_us()
@@ -534,6 +554,8 @@ class Controller(Node):
         elif safe.fault:
             level, message = ERROR, (f"fault: {safe.fault}: {safe.fault_text}; no command for "
                                      "untrusted states")
+        elif self._rejection_recent(safe):
+            level, message = ERROR, f"bad policy: {safe.last_policy_error}"
         elif self.wait_for_plan:
             level, message = OK, "waiting for the first plan (wait_for_plan): no commands"
         elif self.ticks == 0:
