@@ -225,15 +225,15 @@ def test_contract_topics_subscribed_at_startup_one_shot_recorded(
     # no graph poll after start-up: only the start-up subscriptions can record the goal
     rec = _recorder(python, bag, ros_env, "poll_period:=1000.0", "exclude:=['/aac/plan']")
     try:
-        assert graph.wait(lambda: graph.recorder_subs(GOAL_POINT)), rec.stderr
+        # every contract topic subscribed (DDS announces the subscriptions one by one)
+        contract = (GOAL_POINT, JOINT_STATES, COMMANDS, CLOCK, GOAL, POLICY, DIAGNOSTICS)
+        assert graph.wait(lambda: all(graph.recorder_subs(t) for t in contract)), \
+            ([t for t in contract if not graph.recorder_subs(t)], rec.stderr)
         # the QoS of the stack: latched policy, reliable volatile states
         policy = graph.recorder_subs(POLICY)[0].qos_profile
         assert policy.durability.name == "TRANSIENT_LOCAL" and policy.reliability.name == "RELIABLE"
         states = graph.recorder_subs(JOINT_STATES)[0].qos_profile
         assert states.durability.name == "VOLATILE" and states.reliability.name == "RELIABLE"
-        for topic in (JOINT_STATES, COMMANDS, CLOCK, GOAL,
-                      POLICY, DIAGNOSTICS):
-            assert graph.recorder_subs(topic), topic
         assert not graph.recorder_subs(PLAN)  # excluded
         assert not graph.node.get_publishers_info_by_topic(GOAL_POINT)
         script = tmp_path / "one_shot.py"
