@@ -68,7 +68,7 @@ from aac_ros.bag.writer import LOST_KEY, LOST_TOTAL_KEY, BagWriter, header_stamp
 from aac_ros.errors import UserError
 from aac_ros.nodes.common import DIAG_QOS, PROGRESS_QOS, qos_profile
 from aac_ros.nodes.params import declare_realtime_priority
-from aac_ros.nodes.runtime import run_node
+from aac_ros.nodes.runtime import quiet_on_shutdown, run_node
 from aac_ros.paths import config_path
 
 #: Subscription event callbacks (message lost, incompatible QoS). Off: with the
@@ -343,9 +343,12 @@ class Recorder(Node):
         from diagnostic_msgs.msg import DiagnosticArray
 
         self._diag_pub = self.create_publisher(DiagnosticArray, p["diagnostics_topic"], DIAG_QOS)
-        self._poll_timer = self.create_timer(p["poll_period"], self.poll_graph,
+        # timers and callbacks quiet when SIGINT/SIGTERM shut the context down mid-callback
+        self._poll_timer = self.create_timer(p["poll_period"],
+                                             quiet_on_shutdown(self, self.poll_graph),
                                              clock=self._steady)
-        self._diag_timer = (self.create_timer(p["diagnostics_period"], self.publish_diagnostics,
+        self._diag_timer = (self.create_timer(p["diagnostics_period"],
+                                              quiet_on_shutdown(self, self.publish_diagnostics),
                                               clock=self._steady)
                             if p["diagnostics_period"] > 0 else None)
         # names as remapped for this node (e.g. a namespaced stack: /arm2/joint_states)
@@ -373,9 +376,9 @@ class Recorder(Node):
                 self._progress_enc = ClockEncoder()
                 self._progress_pub = self.create_publisher(ClockMsg, topics.RECORDER_PROGRESS,
                                                            PROGRESS_QOS)
-                self._progress_timer = self.create_timer(PROGRESS_PERIOD_S,
-                                                         self.publish_progress,
-                                                         clock=self._steady)
+                self._progress_timer = self.create_timer(
+                    PROGRESS_PERIOD_S, quiet_on_shutdown(self, self.publish_progress),
+                    clock=self._steady)
             self.poll_graph()
         except BaseException:
             self.writer.close()
@@ -515,7 +518,7 @@ class Recorder(Node):
             rec.rmw_lost += int(info.total_count_change)
 
         return self.create_subscription(
-            rec.msg_class, rec.name, on_message, rec.qos, raw=True,
+            rec.msg_class, rec.name, quiet_on_shutdown(self, on_message), rec.qos, raw=True,
             event_callbacks=SubscriptionEventCallbacks(message_lost=on_lost,
                                                        incompatible_qos=_ignore_event)
             if RMW_EVENTS else None)
