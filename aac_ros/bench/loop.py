@@ -692,8 +692,11 @@ def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
         first = _wait_diag(probe, "sim_arm", args.startup_timeout, since=time.perf_counter(),
                            pred=lambda st: _sim_ticks(st) > 0
                            and _status_number(st, "latency_median_us") is not None)
+        if first is None:  # no answer timed yet: measure from the first tick (latency None)
+            first = _wait_diag(probe, "sim_arm", args.startup_timeout, since=0.0,
+                               pred=lambda st: _sim_ticks(st) > 0)
         if first is None:
-            raise RuntimeError(f"real-time sim_arm reports no answered ticks ({loop})")
+            raise RuntimeError("real-time sim_arm reports no ticks")
         # warm-up: skip the first second of commands
         first = _wait_diag(probe, "sim_arm", 10.0, since=first.wall + 1.0)
         last = _wait_diag(probe, "sim_arm", seconds + 10.0, since=first.wall + seconds)
