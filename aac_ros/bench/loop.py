@@ -731,7 +731,8 @@ def _realtime_phase(args: Any, log_dir: Path, env: Mapping[str, str],
     progress(f"bench loop: real time ({loop}, {what}) on-time "
              f"{out['realtime_on_time_fraction']:.4f}, {out['realtime_tick_rate_hz']:.0f} "
              "ticks/s, latency median "
-             f"{out['realtime_latency_median_s'] * 1e3:.3f} ms")
+             + (f"{out['realtime_latency_median_s'] * 1e3:.3f} ms"
+                if out["realtime_latency_median_s"] is not None else "not measured"))
     return out
 
 
